@@ -1,0 +1,8 @@
+"""lifelongpr: lifelong LiDAR point-cloud place recognition.
+
+Replay sample selection (InfoQ allocation, greedy diversity, greedy forgetting), a prompt module with
+two-stage training, InCloud-style distillation, the FT / InCloud / CCL / Joint baselines, three
+backbones (PointNetVLAD, MinkLoc3D, PatchAugNet), real benchmark readers and a synthetic benchmark.
+"""
+
+__version__ = "0.1.0"

@@ -1,0 +1,67 @@
+"""The ``lifelongpr`` console script: parses arguments and hands over to a command module.
+
+Each subcommand lives in ``lifelongpr.commands.<name>`` and defines ``HELP`` (one line),
+``add_arguments(parser)`` and ``run(args) -> int``. Modules are imported only when their command
+runs, so ``lifelongpr metrics`` does not pay for importing torch.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from .errors import LifelongPRError
+
+# name -> one-line help (kept here so --help does not import every command module)
+COMMANDS = {
+    "demo": "generate synth-seq1, run ft / incloud / lifelongpr on MinkLoc3D, print the table",
+    "generate": "generate the synthetic lifelong benchmark (a domain or a protocol preset)",
+    "prepare": "build training tuples and evaluation sets from raw runs (submaps + CSV)",
+    "train": "train a backbone on one environment of a protocol",
+    "eval": "evaluate a checkpoint on a protocol's environments",
+    "run": "a lifelong run: train a method over a protocol's environments in order",
+    "report": "compare run directories: tables, recall-matrix heatmaps, recall over stages",
+    "metrics": "mR@1, mIR@1 and F of a recall matrix (JSON file or results.json)",
+    "query": "describe a cloud with a trained model and find its nearest places in a map",
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from . import __version__
+
+    parser = argparse.ArgumentParser(prog="lifelongpr", description=__doc__.splitlines()[0])
+    parser.add_argument("--version", action="version", version=f"lifelongpr {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name, help_text in COMMANDS.items():
+        sub.add_parser(name, help=help_text, add_help=False)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = build_parser()
+    if not argv or argv[0] not in COMMANDS:
+        args = parser.parse_args(argv)  # prints help / version / an error naming the valid commands
+        parser.print_help()
+        return 2
+    name = argv[0]
+    module = importlib.import_module(f"lifelongpr.commands.{name}")
+    sub = argparse.ArgumentParser(prog=f"lifelongpr {name}", description=COMMANDS[name])
+    module.add_arguments(sub)
+    args = sub.parse_args(argv[1:])
+    try:
+        return int(module.run(args) or 0)
+    except LifelongPRError as exc:
+        print(f"lifelongpr {name}: error: {exc}", file=sys.stderr)
+        return 2
+    except FileNotFoundError as exc:
+        print(f"lifelongpr {name}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"lifelongpr {name}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

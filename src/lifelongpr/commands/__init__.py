@@ -1,0 +1,1 @@
+"""Subcommands of the ``lifelongpr`` console script, one module each (see ``lifelongpr.cli``)."""

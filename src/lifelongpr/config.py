@@ -1,0 +1,294 @@
+"""Typed configuration: dataclasses loaded from YAML, with dotted command-line overrides.
+
+``load_config(path, overrides)`` reads a YAML mapping into :class:`RunConfig`; ``overrides`` are
+``"section.key=value"`` strings (``--set train.epochs=5``) whose values are parsed as YAML scalars.
+Unknown keys and values of the wrong type raise :class:`~lifelongpr.errors.ConfigError` naming the
+dotted key, so a typo never silently falls back to a default.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping
+
+import yaml
+
+from .errors import ConfigError
+
+PACKAGE_CONFIG_DIR = Path(__file__).resolve().parent / "configs"
+
+
+# --------------------------------------------------------------------------------------------
+# generic machinery
+# --------------------------------------------------------------------------------------------
+
+
+def _type_name(tp: Any) -> str:
+    return getattr(tp, "__name__", None) or str(tp).replace("typing.", "")
+
+
+def _coerce(value: Any, tp: Any, key: str) -> Any:
+    """Check (and mildly coerce: int -> float) ``value`` against the annotation ``tp``."""
+    origin = typing.get_origin(tp)
+    if tp is Any:
+        return value
+    if origin in (typing.Union, types.UnionType):
+        args = typing.get_args(tp)
+        if value is None and type(None) in args:
+            return None
+        errors = []
+        for arg in args:
+            if arg is type(None):
+                continue
+            try:
+                return _coerce(value, arg, key)
+            except ConfigError as exc:
+                errors.append(str(exc))
+        raise ConfigError(f"{key}: expected {' or '.join(_type_name(a) for a in args)}, got {value!r}")
+    if origin is typing.Literal:
+        allowed = typing.get_args(tp)
+        if value not in allowed:
+            raise ConfigError(f"{key}: expected one of {list(allowed)}, got {value!r}")
+        return value
+    if dataclasses.is_dataclass(tp):
+        if isinstance(value, tp):
+            return value
+        if not isinstance(value, Mapping):
+            raise ConfigError(f"{key}: expected a mapping, got {value!r}")
+        return from_dict(tp, value, prefix=key)
+    if origin in (list, tuple):
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"{key}: expected a list, got {value!r}")
+        (item_tp,) = typing.get_args(tp)[:1] or (Any,)
+        return [_coerce(v, item_tp, f"{key}[{i}]") for i, v in enumerate(value)]
+    if origin is dict or tp is dict:
+        if not isinstance(value, Mapping):
+            raise ConfigError(f"{key}: expected a mapping, got {value!r}")
+        return dict(value)
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{key}: expected a number, got {value!r}")
+        return float(value)
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{key}: expected an integer, got {value!r}")
+        return value
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{key}: expected true or false, got {value!r}")
+        return value
+    if tp is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{key}: expected a string, got {value!r}")
+        return value
+    if isinstance(tp, type) and not isinstance(value, tp):
+        raise ConfigError(f"{key}: expected {_type_name(tp)}, got {value!r}")
+    return value
+
+
+def from_dict(cls: type, data: Mapping[str, Any], prefix: str = "") -> Any:
+    """Build dataclass ``cls`` from ``data``; unknown keys and wrong types name the dotted key."""
+    if not isinstance(data, Mapping):
+        raise ConfigError(f"{prefix or cls.__name__}: expected a mapping, got {data!r}")
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - set(fields))
+    if unknown:
+        where = f"{prefix}." if prefix else ""
+        raise ConfigError(
+            f"unknown key {where}{unknown[0]} (valid keys{' of ' + prefix if prefix else ''}: "
+            f"{', '.join(sorted(fields))})"
+        )
+    kwargs = {}
+    for name, value in data.items():
+        kwargs[name] = _coerce(value, hints[name], f"{prefix}.{name}" if prefix else name)
+    try:
+        return cls(**kwargs)
+    except TypeError as exc:  # a required field is missing
+        raise ConfigError(f"{prefix or cls.__name__}: {exc}") from None
+
+
+def to_dict(obj: Any) -> Any:
+    """Plain-Python (YAML/JSON-ready) form of a config dataclass."""
+    if dataclasses.is_dataclass(obj):
+        return {f.name: to_dict(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+    if isinstance(obj, (list, tuple)):
+        return [to_dict(v) for v in obj]
+    if isinstance(obj, dict):
+        return {k: to_dict(v) for k, v in obj.items()}
+    return obj
+
+
+def parse_override(text: str) -> tuple[list[str], Any]:
+    """``"train.epochs=5"`` -> (["train", "epochs"], 5). Values are YAML scalars or lists."""
+    if "=" not in text:
+        raise ConfigError(f"--set {text!r}: expected KEY=VALUE, e.g. train.epochs=5")
+    key, raw = text.split("=", 1)
+    key = key.strip()
+    if not key or any(not part for part in key.split(".")):
+        raise ConfigError(f"--set {text!r}: empty key")
+    try:
+        value = yaml.safe_load(raw) if raw.strip() else ""
+    except yaml.YAMLError:
+        value = raw
+    return key.split("."), value
+
+
+def apply_overrides(data: dict, overrides: list[str] | None) -> dict:
+    """Apply dotted overrides to a nested mapping (in place) and return it.
+
+    Only the path is created here; whether a key exists is checked by :func:`from_dict`, so a
+    misspelt override fails with the same message as a misspelt YAML key.
+    """
+    for text in overrides or []:
+        path, value = parse_override(text)
+        node = data
+        for i, part in enumerate(path[:-1]):
+            child = node.get(part)
+            if child is None:
+                child = node[part] = {}
+            if not isinstance(child, dict):
+                raise ConfigError(f"--set {text}: {'.'.join(path[: i + 1])} is not a section")
+            node = child
+        node[path[-1]] = value
+    return data
+
+
+def read_yaml(path: str | Path) -> dict:
+    """Read a YAML mapping; a missing file or a non-mapping top level names the file."""
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"{path}: no such file")
+    try:
+        data = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{path}: not valid YAML ({exc})") from None
+    if data is None:
+        data = {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: expected a YAML mapping at the top level")
+    return data
+
+
+def resolve_config_file(name_or_path: str, kind: str) -> Path:
+    """A path as given, or the name of a shipped file in ``configs/<kind>/`` (with or without .yaml)."""
+    path = Path(name_or_path)
+    if path.is_file():
+        return path
+    shipped_dir = PACKAGE_CONFIG_DIR / kind
+    stem = name_or_path[:-5] if name_or_path.endswith(".yaml") else name_or_path
+    shipped = shipped_dir / f"{stem}.yaml"
+    if shipped.is_file():
+        return shipped
+    valid = sorted(p.stem for p in shipped_dir.glob("*.yaml"))
+    raise ConfigError(f"{kind[:-1] if kind.endswith('s') else kind} {name_or_path!r}: no such file and "
+                      f"not a shipped name (shipped: {', '.join(valid) or 'none'})")
+
+
+# --------------------------------------------------------------------------------------------
+# the run configuration
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass
+class AugmentConfig:
+    """Training augmentation (REFERENCE.md §2). Per-cloud terms really are applied."""
+
+    enabled: bool = True
+    jitter_sigma: float = 0.001
+    jitter_clip: float = 0.002
+    remove_max_fraction: float = 0.1
+    translate: float = 0.01
+    block_probability: float = 0.4
+    rotate_degrees: float = 5.0
+    flip: bool = True
+
+
+@dataclass
+class TrainConfig:
+    """One training phase's loop settings (shared by every strategy)."""
+
+    epochs: int = 60
+    batch_size: int = 16
+    batch_size_limit: int = 256
+    batch_expansion_rate: float = 1.4
+    batch_expansion_threshold: float = 0.7
+    lr: float = 1e-3
+    weight_decay: float = 1e-3
+    milestones: list[int] = field(default_factory=lambda: [30])
+    lr_gamma: float = 0.1
+    grad_clip: float = 0.0  # 0 disables clipping
+    margin: float = 0.2
+    precision: typing.Literal["fp32", "bf16", "auto"] = "fp32"
+    batches_per_epoch: int = 0  # 0: one pass over the environment's places
+    eval_batch_size: int = 32
+    augment: AugmentConfig = field(default_factory=AugmentConfig)
+
+
+@dataclass
+class ModelConfig:
+    """Backbone name and its keyword arguments for ``create_model``."""
+
+    backbone: str = "minkloc3d"
+    params: dict = field(default_factory=dict)
+
+
+@dataclass
+class MemoryConfig:
+    """Replay memory and its selection policy (LifelongPR's selection and the baselines' random one)."""
+
+    k_total: int = 256
+    select: typing.Literal["random", "greedy"] = "random"
+    forget: typing.Literal["random", "greedy"] = "random"
+    infoq: bool = False
+    tau: float = 4.0
+    alpha: float = 4.0
+    gamma: float = 0.2
+    eps: float = 1e-6
+    d_thr: float = 1000.0
+    features: typing.Literal["descriptor", "position"] = "descriptor"
+
+
+@dataclass
+class RunConfig:
+    """Everything a lifelong run (or a one-environment training) depends on."""
+
+    seed: int = 0
+    device: str = "cpu"
+    threads: int = 0  # 0: leave torch's default
+    protocol: str = ""
+    data_root: str = ""
+    train: TrainConfig = field(default_factory=TrainConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    memory: MemoryConfig = field(default_factory=MemoryConfig)
+    # The method's own hyperparameters; the strategy validates them with its own dataclass.
+    method: dict = field(default_factory=lambda: {"name": "ft"})
+
+
+def load_config(path: str | Path | None = None, overrides: list[str] | None = None,
+                base: Mapping[str, Any] | None = None) -> RunConfig:
+    """Load a :class:`RunConfig` from ``base`` (a mapping), then the YAML at ``path``, then overrides."""
+    data: dict = merge_dicts({}, dict(base or {}))
+    if path is not None:
+        data = merge_dicts(data, read_yaml(path))
+    apply_overrides(data, overrides)
+    try:
+        return from_dict(RunConfig, data)
+    except ConfigError as exc:
+        where = f"{path}: " if path is not None else ""
+        raise ConfigError(f"{where}{exc}") from None
+
+
+def merge_dicts(base: dict, update: Mapping[str, Any]) -> dict:
+    """Recursive merge of ``update`` into a copy of ``base``."""
+    out = dict(base)
+    for key, value in update.items():
+        if isinstance(value, Mapping) and isinstance(out.get(key), dict):
+            out[key] = merge_dicts(out[key], value)
+        else:
+            out[key] = value
+    return out
