@@ -1,0 +1,358 @@
+"""Reading, validating and writing LiDAR submaps.
+
+Supported formats (by file extension, case-insensitive):
+
+``.bin``
+    Raw little-endian float64, no header, x y z interleaved per point (Oxford RobotCar and In-house:
+    4096 x 3 values = 98,304 bytes). The value count must be a multiple of 3.
+``.npy``
+    A numeric array of shape (N, 3) or (N, 4) (MulRan: x, y, z, reflectance); only xyz is used.
+``.ply``
+    A ``vertex`` element with ``x``, ``y``, ``z`` properties (read with ``plyfile``).
+``.pcd``
+    Point Cloud Library files, ``DATA ascii`` or ``DATA binary`` with ``x y z`` fields (our own
+    reader; ``binary_compressed`` is refused with a clear error).
+``.las`` / ``.laz``
+    Read with ``laspy`` (scaled x, y, z); ``.laz`` needs a LAZ backend (``pip install 'laspy[lazrs]'``).
+
+Scale detection (the MulRan rule)
+---------------------------------
+The public MulRan preprocessing centres each submap and then divides xyz by 1000 where it meant to
+divide by the submap's radius, so its clouds span about +-0.025 instead of [-1, 1]. With
+``rescale=True`` :func:`read_cloud` multiplies a cloud by :func:`detect_scale`'s factor:
+
+* if the largest absolute coordinate is below :data:`SCALE_THRESHOLD` (0.1) and above zero, the
+  cloud is taken to be in MulRan's kilometre units and multiplied by :data:`MULRAN_RESCALE`
+  = 1000 / 25 = 40: back to metres (x 1000), then divided by the 25 m crop radius of the MulRan
+  recipe, which puts it in the [-1, 1]-like units of the other benchmarks that the models expect;
+* otherwise the factor is 1 (the cloud is returned as stored).
+
+Metric clouds (coordinates in metres) are not normalised by this module: submaps of the benchmark
+format are expected to be normalised already.
+
+Writers (:func:`write_bin`, :func:`write_npy`) are atomic: they write a temporary file in the
+destination folder and ``os.replace`` it, so an existing file is never left half-written.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import tempfile
+from pathlib import Path
+from typing import IO, Iterator, Optional, Union
+
+import numpy as np
+
+from ..errors import DataError
+
+PathLike = Union[str, "os.PathLike[str]"]
+
+POINTS_PER_SUBMAP = 4096
+"""Points per submap in every public benchmark (Oxford, In-house, MulRan, Wuhan)."""
+
+SCALE_THRESHOLD = 0.1
+"""A cloud whose largest absolute coordinate is below this is in MulRan's /1000 units."""
+
+MULRAN_RESCALE = 1000.0 / 25.0
+"""Factor applied to such a cloud: x 1000 back to metres, / 25 m (MulRan crop radius) to [-1, 1]."""
+
+SUPPORTED_EXTENSIONS = (".bin", ".npy", ".ply", ".pcd", ".las", ".laz")
+
+_BIN_DTYPE = np.dtype("<f8")
+
+
+# --------------------------------------------------------------------------------------------
+# atomic writing (shared by the data modules)
+# --------------------------------------------------------------------------------------------
+
+
+@contextlib.contextmanager
+def atomic_open(path: PathLike, mode: str = "wb") -> Iterator[IO]:
+    """Open a temporary file beside ``path``; on success it replaces ``path`` atomically.
+
+    On any error the temporary file is removed and ``path`` (if it existed) is untouched.
+    """
+    if mode not in ("wb", "w"):
+        raise ValueError(f"atomic_open: mode must be 'wb' or 'w', got {mode!r}")
+    target = Path(path)
+    folder = target.parent if str(target.parent) else Path(".")
+    if not folder.is_dir():
+        raise DataError(f"{target}: folder {folder} does not exist")
+    fd, tmp_name = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=folder)
+    try:
+        with os.fdopen(fd, mode, **({} if "b" in mode else {"encoding": "utf-8", "newline": ""})) as handle:
+            yield handle
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.replace(tmp_name, target)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp_name)
+        raise
+
+
+def atomic_write_bytes(path: PathLike, data: bytes) -> None:
+    """Write ``data`` to ``path`` atomically (temporary file in the same folder + ``os.replace``)."""
+    with atomic_open(path, "wb") as handle:
+        handle.write(data)
+
+
+# --------------------------------------------------------------------------------------------
+# scale and validation
+# --------------------------------------------------------------------------------------------
+
+
+def detect_scale(points: np.ndarray, threshold: float = SCALE_THRESHOLD,
+                 factor: float = MULRAN_RESCALE) -> float:
+    """Factor to multiply ``points`` by to bring them to normalised units (see the module docstring).
+
+    Returns ``factor`` when ``0 < max |coordinate| < threshold`` (MulRan's /1000 clouds), else 1.0.
+    """
+    pts = np.asarray(points)
+    if pts.size == 0:
+        return 1.0
+    extent = float(np.max(np.abs(pts[..., :3])))
+    if 0.0 < extent < threshold:
+        return float(factor)
+    return 1.0
+
+
+def _validate(points: np.ndarray, path: PathLike, expected_points: Optional[int], min_points: int,
+              drop_non_finite: bool) -> np.ndarray:
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise DataError(f"{path}: expected points of shape (N, 3), got {points.shape}")
+    finite = np.isfinite(points).all(axis=1)
+    if not finite.all():
+        bad = int((~finite).sum())
+        if not drop_non_finite:
+            first = int(np.flatnonzero(~finite)[0])
+            raise DataError(
+                f"{path}: {bad} of {len(points)} points have NaN or infinite coordinates "
+                f"(first at point {first}); expected finite x, y, z")
+        points = points[finite]
+    if expected_points is not None and len(points) != int(expected_points):
+        raise DataError(f"{path}: expected {int(expected_points)} points, got {len(points)}")
+    if len(points) < min_points:
+        raise DataError(f"{path}: expected at least {min_points} point(s), got {len(points)}")
+    return points
+
+
+# --------------------------------------------------------------------------------------------
+# readers
+# --------------------------------------------------------------------------------------------
+
+
+def _read_bin(path: Path) -> np.ndarray:
+    size = path.stat().st_size
+    if size % (3 * _BIN_DTYPE.itemsize) != 0:
+        values = size / _BIN_DTYPE.itemsize
+        raise DataError(
+            f"{path}: {size} bytes is not a whole number of points: a .bin submap holds float64 "
+            f"x, y, z per point (24 bytes each; {POINTS_PER_SUBMAP} points = "
+            f"{POINTS_PER_SUBMAP * 24} bytes), got {values:g} float64 values "
+            f"(truncated file, or not a float64 xyz .bin?)")
+    data = np.fromfile(path, dtype=_BIN_DTYPE)
+    return data.reshape(-1, 3)
+
+
+def _read_npy(path: Path) -> np.ndarray:
+    try:
+        data = np.load(path, allow_pickle=False)
+    except ValueError as exc:  # object arrays need pickle: refused
+        raise DataError(f"{path}: not a plain numeric .npy array ({exc})") from exc
+    except (OSError, EOFError) as exc:
+        raise DataError(f"{path}: cannot read .npy file ({exc})") from exc
+    if not isinstance(data, np.ndarray):
+        raise DataError(f"{path}: expected a single array in the .npy file, got {type(data).__name__}")
+    if data.dtype.kind not in "fiu":
+        raise DataError(f"{path}: expected a numeric array, got dtype {data.dtype}")
+    if data.ndim != 2 or data.shape[1] not in (3, 4):
+        raise DataError(f"{path}: expected an array of shape (N, 3) or (N, 4), got {data.shape}")
+    return data[:, :3]
+
+
+def _read_ply(path: Path) -> np.ndarray:
+    try:
+        from plyfile import PlyData
+    except ImportError as exc:  # pragma: no cover - plyfile is a dependency
+        raise DataError(f"{path}: reading .ply files needs the 'plyfile' package") from exc
+    try:
+        ply = PlyData.read(str(path))
+    except Exception as exc:  # plyfile raises several exception types on malformed files
+        raise DataError(f"{path}: cannot parse .ply file ({exc})") from exc
+    try:
+        vertex = ply["vertex"]
+    except KeyError as exc:
+        raise DataError(f"{path}: expected a 'vertex' element in the .ply file") from exc
+    names = vertex.data.dtype.names or ()
+    missing = [axis for axis in "xyz" if axis not in names]
+    if missing:
+        raise DataError(f"{path}: the 'vertex' element lacks properties {missing}; expected x, y, z")
+    return np.stack([np.asarray(vertex[axis], dtype=np.float64) for axis in "xyz"], axis=1)
+
+
+_PCD_TYPES = {("F", 4): "f4", ("F", 8): "f8", ("I", 1): "i1", ("I", 2): "i2", ("I", 4): "i4",
+              ("I", 8): "i8", ("U", 1): "u1", ("U", 2): "u2", ("U", 4): "u4", ("U", 8): "u8"}
+
+
+def _read_pcd(path: Path) -> np.ndarray:
+    raw = path.read_bytes()
+    header: dict[str, list[str]] = {}
+    offset = 0
+    data_kind = None
+    while offset < len(raw):
+        end = raw.find(b"\n", offset)
+        if end < 0:
+            end = len(raw)
+        line = raw[offset:end].decode("ascii", errors="replace").strip()
+        offset = end + 1
+        if not line or line.startswith("#"):
+            continue
+        key, _, rest = line.partition(" ")
+        key = key.upper()
+        header[key] = rest.split()
+        if key == "DATA":
+            data_kind = rest.strip().lower()
+            break
+    if data_kind is None:
+        raise DataError(f"{path}: not a PCD file: expected a header ending with a 'DATA' line")
+    for field in ("FIELDS", "SIZE", "TYPE"):
+        if field not in header:
+            raise DataError(f"{path}: PCD header lacks the {field} line")
+    fields = header["FIELDS"]
+    sizes = header["SIZE"]
+    types = header["TYPE"]
+    counts = header.get("COUNT", ["1"] * len(fields))
+    if not (len(fields) == len(sizes) == len(types) == len(counts)):
+        raise DataError(f"{path}: PCD header FIELDS, SIZE, TYPE and COUNT have different lengths")
+    missing = [axis for axis in "xyz" if axis not in fields]
+    if missing:
+        raise DataError(f"{path}: PCD FIELDS {fields} lack {missing}; expected x, y, z fields")
+    try:
+        sizes_i = [int(s) for s in sizes]
+        counts_i = [int(c) for c in counts]
+        if "POINTS" in header:
+            n_points = int(header["POINTS"][0])
+        else:
+            n_points = int(header["WIDTH"][0]) * int(header.get("HEIGHT", ["1"])[0])
+    except (ValueError, KeyError, IndexError) as exc:
+        raise DataError(f"{path}: malformed PCD header (SIZE/COUNT/POINTS/WIDTH): {exc}") from exc
+    columns = {}  # field name -> column index in a flattened (ascii) row
+    col = 0
+    dtype_fields = []
+    for i, (name, size, kind, count) in enumerate(zip(fields, sizes_i, types, counts_i)):
+        code = _PCD_TYPES.get((kind.upper(), size))
+        if code is None:
+            raise DataError(f"{path}: unsupported PCD field type {kind}{size} for field {name!r}")
+        unique = name if name not in columns and name != "_" else f"_pad{i}"
+        columns[unique] = col
+        col += count
+        dtype_fields.append((unique, "<" + code, (count,)) if count > 1 else (unique, "<" + code))
+    if data_kind == "ascii":
+        text = raw[offset:].decode("ascii", errors="replace")
+        rows = [line.split() for line in text.splitlines() if line.strip()]
+        if len(rows) != n_points:
+            raise DataError(f"{path}: PCD header says {n_points} points, the ascii data has {len(rows)} rows")
+        try:
+            table = np.array([[float(v) for v in row] for row in rows], dtype=np.float64)
+        except ValueError as exc:
+            raise DataError(f"{path}: PCD ascii data has a non-numeric value ({exc})") from exc
+        if n_points and (table.ndim != 2 or table.shape[1] != col):
+            raise DataError(f"{path}: PCD ascii rows should have {col} values each")
+        if n_points == 0:
+            return np.zeros((0, 3))
+        return table[:, [columns["x"], columns["y"], columns["z"]]]
+    if data_kind == "binary":
+        dtype = np.dtype(dtype_fields)
+        needed = n_points * dtype.itemsize
+        if len(raw) - offset < needed:
+            raise DataError(
+                f"{path}: PCD binary data is truncated: expected {needed} bytes for {n_points} points, "
+                f"got {len(raw) - offset}")
+        records = np.frombuffer(raw, dtype=dtype, count=n_points, offset=offset)
+        return np.stack([records[axis].astype(np.float64) for axis in "xyz"], axis=1)
+    raise DataError(f"{path}: unsupported PCD DATA {data_kind!r}; expected 'ascii' or 'binary'")
+
+
+def _read_las(path: Path) -> np.ndarray:
+    try:
+        import laspy
+    except ImportError as exc:  # pragma: no cover - laspy is a dependency
+        raise DataError(f"{path}: reading .las/.laz files needs the 'laspy' package") from exc
+    try:
+        las = laspy.read(str(path))
+    except Exception as exc:  # laspy raises LaspyException and friends
+        hint = " (.laz needs a backend: pip install 'laspy[lazrs]')" if path.suffix.lower() == ".laz" else ""
+        raise DataError(f"{path}: cannot read LAS/LAZ file ({exc}){hint}") from exc
+    return np.stack([np.asarray(las.x, dtype=np.float64), np.asarray(las.y, dtype=np.float64),
+                     np.asarray(las.z, dtype=np.float64)], axis=1)
+
+
+_READERS = {".bin": _read_bin, ".npy": _read_npy, ".ply": _read_ply, ".pcd": _read_pcd,
+            ".las": _read_las, ".laz": _read_las}
+
+
+def read_cloud(path: PathLike, expected_points: Optional[int] = None, rescale: bool = True,
+               min_points: int = 1, drop_non_finite: bool = False) -> np.ndarray:
+    """Read a submap as an (N, 3) float32 array of x, y, z.
+
+    ``expected_points``: if given, the cloud must have exactly that many points (e.g.
+    :data:`POINTS_PER_SUBMAP`). ``min_points``: the fewest points accepted. ``rescale``: apply
+    :func:`detect_scale` (MulRan's /1000 clouds come back in [-1, 1]-like units).
+    ``drop_non_finite``: drop NaN/inf points (organised PCD clouds) instead of refusing the file.
+
+    Raises :class:`~lifelongpr.errors.DataError` naming the file for a missing file, an unknown
+    extension, a wrong size or shape, non-finite values or too few points.
+    """
+    p = Path(path)
+    ext = p.suffix.lower()
+    reader = _READERS.get(ext)
+    if reader is None:
+        raise DataError(f"{p}: unknown point-cloud extension {p.suffix or '(none)'!r}; "
+                        f"supported: {', '.join(SUPPORTED_EXTENSIONS)}")
+    if not p.is_file():
+        raise DataError(f"{p}: point-cloud file not found")
+    try:
+        points = reader(p)
+    except OSError as exc:
+        raise DataError(f"{p}: cannot read file ({exc})") from exc
+    points = _validate(np.asarray(points, dtype=np.float64), p, expected_points, int(min_points),
+                       drop_non_finite)
+    if rescale:
+        factor = detect_scale(points)
+        if factor != 1.0:
+            points = points * factor
+    return points.astype(np.float32)
+
+
+# --------------------------------------------------------------------------------------------
+# writers
+# --------------------------------------------------------------------------------------------
+
+
+def _as_points(points: np.ndarray, path: PathLike, allowed_columns: tuple[int, ...]) -> np.ndarray:
+    arr = np.asarray(points)
+    if arr.dtype.kind not in "fiu":
+        raise DataError(f"{path}: expected numeric points, got dtype {arr.dtype}")
+    shapes = " or ".join(f"(N, {c})" for c in allowed_columns)
+    if arr.ndim != 2 or arr.shape[1] not in allowed_columns:
+        raise DataError(f"{path}: expected points of shape {shapes}, got {arr.shape}")
+    if not np.isfinite(arr).all():
+        raise DataError(f"{path}: refusing to write NaN or infinite coordinates")
+    return arr
+
+
+def write_bin(path: PathLike, points: np.ndarray) -> None:
+    """Write an (N, 3) cloud as raw little-endian float64 (the Oxford / In-house ``.bin``), atomically."""
+    arr = _as_points(points, path, (3,))
+    atomic_write_bytes(path, np.ascontiguousarray(arr, dtype=_BIN_DTYPE).tobytes())
+
+
+def write_npy(path: PathLike, points: np.ndarray) -> None:
+    """Write an (N, 3) or (N, 4) cloud as ``.npy`` (dtype kept; float64 is stored as given), atomically."""
+    arr = _as_points(points, path, (3, 4))
+    if not str(path).endswith(".npy"):
+        raise DataError(f"{path}: expected a file name ending in .npy")
+    with atomic_open(path, "wb") as handle:
+        np.save(handle, np.ascontiguousarray(arr), allow_pickle=False)
