@@ -1,0 +1,179 @@
+"""Evaluation protocols: an ordered list of environments, each with its data and evaluation sets.
+
+A protocol YAML names the environments of a lifelong sequence in training order. Paths are relative
+to a data root given on the command line (``--data-root``), or to the file's own ``data_root:``
+(itself relative to the YAML's folder). See ``docs/architecture.md`` for the format and
+``configs/protocols/`` for the shipped files.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from ..config import from_dict, read_yaml, resolve_config_file
+from ..errors import ConfigError
+
+EVALUATION_MODES = ("multi-session", "single-session")
+
+
+@dataclass
+class Thresholds:
+    """Distances (metres) and times (seconds) of the data set's protocol (REFERENCE.md §1)."""
+
+    positive: float = 10.0
+    negative: float = 50.0
+    true_neighbour: float = 25.0
+    time_window: float = 90.0
+    revisit_radius: float = 10.0
+    false_positive_radius: float = 20.0
+
+
+@dataclass
+class _EvaluationEntry:
+    name: str
+    mode: typing.Literal["multi-session", "single-session"]
+    database: str
+    query: typing.Optional[str] = None
+
+
+@dataclass
+class _EnvironmentEntry:
+    name: str
+    train: str
+    evaluation: list[_EvaluationEntry]
+    root: str = "."
+    thresholds: Thresholds = field(default_factory=Thresholds)
+    description: str = ""
+
+
+@dataclass
+class _ProtocolFile:
+    name: str
+    environments: list[_EnvironmentEntry]
+    description: str = ""
+    data_root: typing.Optional[str] = None
+
+
+@dataclass
+class EvaluationSpec:
+    """One evaluation set of an environment (a multi-session pair of pickles or one MulRan run)."""
+
+    name: str
+    mode: str
+    database: Path
+    query: Path | None
+
+
+@dataclass
+class EnvironmentSpec:
+    """One environment of a lifelong sequence, with absolute paths."""
+
+    name: str
+    root: Path
+    train: Path
+    evaluation: list[EvaluationSpec]
+    thresholds: Thresholds
+
+
+@dataclass
+class Protocol:
+    """An ordered sequence of environments."""
+
+    name: str
+    environments: list[EnvironmentSpec]
+    source: Path
+    data_root: Path
+
+    @property
+    def names(self) -> list[str]:
+        return [env.name for env in self.environments]
+
+    def environment(self, name: str) -> EnvironmentSpec:
+        for env in self.environments:
+            if env.name == name:
+                return env
+        raise ConfigError(f"protocol {self.name}: no environment {name!r} (environments: "
+                          f"{', '.join(self.names)})")
+
+    def to_dict(self) -> dict:
+        return {
+            "name": self.name,
+            "source": str(self.source),
+            "data_root": str(self.data_root),
+            "environments": [
+                {
+                    "name": env.name,
+                    "root": str(env.root),
+                    "train": str(env.train),
+                    "evaluation": [
+                        {"name": ev.name, "mode": ev.mode, "database": str(ev.database),
+                         "query": None if ev.query is None else str(ev.query)}
+                        for ev in env.evaluation
+                    ],
+                    "thresholds": dataclasses.asdict(env.thresholds),
+                }
+                for env in self.environments
+            ],
+        }
+
+
+def load_protocol(name_or_path: str | Path, data_root: str | Path | None = None) -> Protocol:
+    """Read a protocol YAML (a path, or the name of a shipped one such as ``seq1``).
+
+    ``data_root`` overrides the file's own ``data_root``; without either, paths are relative to the
+    YAML's folder. Typos in keys, an empty environment list, duplicate names and a multi-session set
+    without its query pickle are errors naming the file and the key.
+    """
+    path = resolve_config_file(str(name_or_path), "protocols")
+    raw = read_yaml(path)
+    try:
+        parsed = from_dict(_ProtocolFile, raw)
+    except ConfigError as exc:
+        raise ConfigError(f"{path}: {exc}") from None
+    if not parsed.environments:
+        raise ConfigError(f"{path}: environments: the protocol lists no environment")
+    names = [env.name for env in parsed.environments]
+    duplicates = sorted({n for n in names if names.count(n) > 1})
+    if duplicates:
+        raise ConfigError(f"{path}: environments: duplicate name {duplicates[0]!r}")
+
+    if data_root is not None:
+        root = Path(data_root).expanduser().resolve()
+    elif parsed.data_root is not None:
+        root = (path.parent / parsed.data_root).resolve()
+    else:
+        root = path.parent.resolve()
+
+    environments = []
+    for i, env in enumerate(parsed.environments):
+        where = f"{path}: environments[{i}] ({env.name})"
+        if not env.evaluation:
+            raise ConfigError(f"{where}: evaluation: no evaluation set")
+        specs = []
+        for j, ev in enumerate(env.evaluation):
+            if ev.mode == "multi-session" and not ev.query:
+                raise ConfigError(f"{where}: evaluation[{j}].query: a multi-session set needs "
+                                  "its query pickle")
+            specs.append(EvaluationSpec(name=ev.name, mode=ev.mode, database=root / ev.database,
+                                        query=None if not ev.query else root / ev.query))
+        environments.append(EnvironmentSpec(name=env.name, root=root / env.root,
+                                            train=root / env.train, evaluation=specs,
+                                            thresholds=env.thresholds))
+    return Protocol(name=parsed.name, environments=environments, source=path, data_root=root)
+
+
+def check_protocol_data(protocol: Protocol, environments: list[str] | None = None) -> None:
+    """Fail early, naming the environment and the file, when a protocol's data is missing."""
+    for env in protocol.environments:
+        if environments is not None and env.name not in environments:
+            continue
+        missing = [p for p in [env.train] + [e.database for e in env.evaluation]
+                   + [e.query for e in env.evaluation if e.query is not None] if not p.is_file()]
+        if missing:
+            raise ConfigError(
+                f"protocol {protocol.name}, environment {env.name}: missing data file {missing[0]} "
+                f"(data root {protocol.data_root}; generate synthetic data with `lifelongpr generate` "
+                "or pass --data-root)")
