@@ -1,0 +1,164 @@
+"""Submap recipes as the real datasets build them: crop, remove the ground, downsample, normalise.
+
+Pure functions (numpy in, numpy out); every random choice takes a ``numpy.random.Generator``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from ...errors import ConfigError
+
+NORMALISATIONS = ("pnv", "unit_ball", "box", "mulran")
+
+
+def crop(points: np.ndarray, centre: np.ndarray, radius: float, *extra: np.ndarray):
+    """Keep the points within ``radius`` metres (horizontal distance) of ``centre``."""
+    d = points[:, :2] - np.asarray(centre, dtype=np.float64)[:2]
+    keep = (d * d).sum(1) <= radius * radius
+    return (points[keep],) + tuple(e[keep] for e in extra)
+
+
+def fit_ground_plane(points: np.ndarray, rng: np.random.Generator, threshold: float = 0.2,
+                     max_tilt_deg: float = 10.0, hypotheses: int = 48, sample: int = 2000,
+                     below: float | None = None):
+    """RANSAC plane whose normal is within ``max_tilt_deg`` of vertical.
+
+    An unconstrained "largest plane" picks a facade in street canyons; here the hypotheses whose
+    normal is too tilted are discarded before scoring. ``below`` restricts the minimal samples to
+    points lower than that height (the sensor's), which speeds up finding the ground. Returns
+    ``(normal (3,), offset)`` with ``normal . p + offset = 0`` and ``normal_z > 0``, or ``None``.
+    """
+    if len(points) < 3:
+        return None
+    cand = points if below is None else points[points[:, 2] < below]
+    if len(cand) < 3:
+        cand = points
+    sub = points[rng.choice(len(points), min(sample, len(points)), replace=False)]
+    tri = cand[rng.integers(0, len(cand), (hypotheses, 3))]
+    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    norm = np.linalg.norm(n, axis=1)
+    ok = norm > 1e-9
+    n = n[ok] / norm[ok, None]
+    tri = tri[ok]
+    n *= np.where(n[:, 2] < 0, -1.0, 1.0)[:, None]
+    ok = n[:, 2] >= math.cos(math.radians(max_tilt_deg))
+    n, tri = n[ok], tri[ok]
+    if len(n) == 0:
+        return None
+    d = -(n * tri[:, 0]).sum(1)
+    dist = np.abs(sub @ n.T + d)                  # (sample, hypotheses)
+    score = (dist < threshold).sum(0)
+    best = int(np.argmax(score))
+    normal, offset = n[best], d[best]
+    # least-squares refinement z = a x + b y + c on the inliers, kept near-horizontal
+    inl = sub[np.abs(sub @ normal + offset) < threshold]
+    if len(inl) >= 10:
+        A = np.column_stack([inl[:, 0], inl[:, 1], np.ones(len(inl))])
+        coef, *_ = np.linalg.lstsq(A, inl[:, 2], rcond=None)
+        refined = np.array([-coef[0], -coef[1], 1.0])
+        length = np.linalg.norm(refined)
+        if refined[2] / length >= math.cos(math.radians(max_tilt_deg)):
+            normal, offset = refined / length, -coef[2] / length
+    return normal, float(offset)
+
+
+def remove_ground(points: np.ndarray, rng: np.random.Generator, threshold: float = 0.2,
+                  max_tilt_deg: float = 10.0, below: float | None = None) -> np.ndarray:
+    """Boolean mask of the points kept: those more than ``threshold`` above the fitted plane."""
+    plane = fit_ground_plane(points, rng, threshold, max_tilt_deg, below=below)
+    if plane is None:
+        return np.ones(len(points), dtype=bool)
+    normal, offset = plane
+    return points @ normal + offset > threshold
+
+
+def _voxel_keys(shifted: np.ndarray, extent: np.ndarray, voxel: float) -> np.ndarray:
+    keys = (shifted / voxel).astype(np.int64)
+    span = (extent / voxel).astype(np.int64) + 1
+    return (keys[:, 0] * span[1] + keys[:, 1]) * span[2] + keys[:, 2]
+
+
+def _voxel_centroids(points: np.ndarray, shifted: np.ndarray, extent: np.ndarray, voxel: float):
+    flat = _voxel_keys(shifted, extent, voxel)
+    _, inverse, counts = np.unique(flat, return_inverse=True, return_counts=True)
+    out = np.empty((len(counts), points.shape[1]))
+    for c in range(points.shape[1]):
+        out[:, c] = np.bincount(inverse, weights=points[:, c], minlength=len(counts))
+    return out / counts[:, None]
+
+
+def _voxel_count(shifted: np.ndarray, extent: np.ndarray, voxel: float) -> int:
+    flat = _voxel_keys(shifted, extent, voxel)
+    flat.sort()
+    return int(1 + np.count_nonzero(flat[1:] != flat[:-1])) if len(flat) else 0
+
+
+def voxel_downsample_exact(points: np.ndarray, n: int, rng: np.random.Generator,
+                           start_voxel: float = 0.3, max_iter: int = 12):
+    """Voxel-downsample to exactly ``n`` points: grow the voxel until at most ``n``, then pad.
+
+    The voxel starts at ``start_voxel`` and grows (a secant step on the count, which falls roughly
+    as voxel^-2 for surfaces) until the voxel centroids number at most ``n``; the remainder is
+    padded with randomly chosen input points. Extra columns (reflectance) are averaged too.
+    Returns ``(points (n, C), voxel_size)``.
+    """
+    if len(points) == 0:
+        raise ConfigError("cannot downsample an empty cloud: the sensor saw nothing (field of "
+                          "view, range or crop too small?)")
+    voxel = float(start_voxel)
+    shifted = points[:, :3] - points[:, :3].min(0)
+    extent = shifted.max(0)
+    count = _voxel_count(shifted, extent, voxel)
+    lo = None  # largest voxel known to give > n
+    for _ in range(max_iter):
+        if count <= n:
+            break
+        lo = voxel
+        voxel *= max(1.02, math.sqrt(count / n) * 1.01)
+        count = _voxel_count(shifted, extent, voxel)
+    while count > n:                                   # safety: always end at <= n
+        voxel *= 1.1
+        count = _voxel_count(shifted, extent, voxel)
+    # one refinement step back towards n from below (closer to n points, fewer pads)
+    if lo is not None and count < 0.93 * n:
+        mid = math.sqrt(lo * voxel)
+        c2 = _voxel_count(shifted, extent, mid)
+        if c2 <= n:
+            voxel, count = mid, c2
+    out = _voxel_centroids(points, shifted, extent, voxel)
+    if len(out) < n:
+        pad = points[rng.integers(0, len(points), n - len(out))]
+        out = np.concatenate([out, pad])
+    return out[rng.permutation(n)], voxel
+
+
+def normalise(points: np.ndarray, convention: str, centre: np.ndarray | None = None) -> np.ndarray:
+    """Normalise xyz per a dataset's convention (extra columns are left as they are).
+
+    - ``pnv`` (Oxford / PointNetVLAD): centroid at 0, mean distance 0.5, then shrunk into [-1, 1]
+      if a point still lies outside;
+    - ``box``: centroid at 0, scaled so the largest absolute coordinate is 1;
+    - ``unit_ball`` (Wuhan): centroid at 0, scaled so the farthest point is at distance 1;
+    - ``mulran``: centred (on ``centre`` or the centroid), metres divided by 1000.
+    """
+    if convention not in NORMALISATIONS:
+        raise ConfigError(f"normalisation {convention!r} is unknown; valid: "
+                          f"{', '.join(NORMALISATIONS)}")
+    out = np.array(points, dtype=np.float64, copy=True)
+    xyz = out[:, :3]
+    xyz -= xyz.mean(0) if centre is None or convention != "mulran" else np.asarray(centre)[:3]
+    if convention == "pnv":
+        xyz *= 0.5 / max(np.linalg.norm(xyz, axis=1).mean(), 1e-9)
+        m = np.abs(xyz).max()
+        if m > 1:
+            xyz /= m
+    elif convention == "box":
+        xyz /= max(np.abs(xyz).max(), 1e-9)
+    elif convention == "unit_ball":
+        xyz /= max(np.linalg.norm(xyz, axis=1).max(), 1e-9)
+    else:
+        xyz /= 1000.0
+    return out

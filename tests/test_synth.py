@@ -1,0 +1,203 @@
+"""Synthetic benchmark: tiny data for every domain, formats, radii, revisits, determinism, resume."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from lifelongpr.data import synth
+from lifelongpr.data.benchmark import load_evaluation_sets, load_training_tuples
+from lifelongpr.data.prepare import read_run_csv
+from lifelongpr.data.synth import recipes
+from lifelongpr.data.synth.raycast import EmbreeCaster, NumpyCaster, embree_available
+from lifelongpr.data.synth.sensors import Rosette, SpinningLidar
+from lifelongpr.errors import ConfigError
+
+ALL = list(synth.DOMAINS)
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    out = tmp_path_factory.mktemp("synth")
+    summaries = {d: synth.generate_domain(d, out, "tiny", seed=3, progress=False) for d in ALL}
+    return out, summaries
+
+
+def _positions(folder: Path) -> dict[str, np.ndarray]:
+    """Submap path -> (northing, easting) read back from the runs' CSVs."""
+    table = {}
+    for csv in sorted(folder.glob("runs/*/pointcloud_locations.csv")):
+        stamps, pos = read_run_csv(csv)
+        ext = synth.DOMAINS[folder.name].extension
+        for s, p in zip(stamps, pos):
+            table[str((csv.parent / "pointcloud" / f"{s}{ext}").resolve())] = p
+    return table
+
+
+def test_every_domain_has_the_layout(data):
+    out, summaries = data
+    for d in ALL:
+        spec = synth.DOMAINS[d]
+        folder = out / d
+        files = sorted(folder.glob(f"runs/*/pointcloud/*{spec.extension}"))
+        assert len(files) == summaries[d]["submaps"] > 0
+        assert (folder / "training_queries.pickle").is_file()
+        for f in files[:: max(1, len(files) // 6)]:
+            if spec.extension == ".bin":
+                assert f.stat().st_size == 4096 * 3 * 8
+                pts = np.fromfile(f, dtype="<f8").reshape(4096, 3)
+                assert np.abs(pts).max() <= 1.0 + 1e-9
+            else:
+                pts = np.load(f)
+                assert pts.dtype == np.float64 and pts.shape == (4096, spec.columns)
+                if spec.normalisation == "mulran":
+                    assert 0.005 < np.abs(pts[:, :3]).max() < 0.1      # xyz / 1000 after centring
+                    assert ((pts[:, 3] >= 0) & (pts[:, 3] <= 1)).all()
+                else:
+                    assert np.linalg.norm(pts, axis=1).max() <= 1.0 + 1e-9
+            assert np.isfinite(pts).all()
+            assert len(np.unique(pts[:, :3], axis=0)) > 1500          # not a padded handful
+    assert (out / "protocol.yaml").is_file()
+
+
+def test_positives_within_radius(data):
+    out, _ = data
+    for d in ALL:
+        th = synth.DOMAINS[d].thresholds
+        folder = out / d
+        pos = _positions(folder)
+        tuples = load_training_tuples(folder / "training_queries.pickle", root=folder)
+        assert len(tuples) > 0
+        xy = np.stack([pos[str(Path(t.path).resolve())] for t in tuples])
+        assert sum(len(t.positives) for t in tuples) > 0
+        for t in tuples:
+            assert t.id not in set(t.positives.tolist()) and t.id in set(t.non_negatives.tolist())
+            if len(t.positives):
+                assert np.linalg.norm(xy[t.positives] - xy[t.id], axis=1).max() <= th["positive"]
+            assert np.linalg.norm(xy[t.non_negatives] - xy[t.id], axis=1).max() <= th["negative"]
+
+
+def test_revisits_in_every_test_run(data):
+    out, _ = data
+    for d in ALL:
+        spec = synth.DOMAINS[d]
+        folder = out / d
+        if spec.mode == "multi-session":
+            sets = load_evaluation_sets(folder / "evaluation_database.pickle",
+                                        folder / "evaluation_query.pickle", root=folder)
+            assert len(sets.database) >= 2
+            for j, per_query in enumerate(sets.true_neighbours):
+                for i in range(len(sets.database)):
+                    if i != j:
+                        assert any(len(q[i]) for q in per_query), (d, j, i)
+        else:
+            pickles = sorted(folder.glob("evaluation_*.pickle"))
+            assert pickles
+            th = spec.thresholds
+            for p in pickles:
+                run = load_evaluation_sets(p, root=folder).database[0]
+                ts = np.asarray(run.timestamps, dtype=np.float64)
+                assert ts.max() - ts.min() < 1e5               # seconds, not microseconds
+                revisits = 0
+                for q in range(len(ts)):
+                    db = ts <= ts[q] - th["time_window"]
+                    if db.any() and np.linalg.norm(run.positions[db] - run.positions[q],
+                                                   axis=1).min() <= th["revisit_radius"]:
+                        revisits += 1
+                assert revisits >= 3, (d, p.name, revisits)
+
+
+def test_protocol_yaml_loads(data):
+    from lifelongpr.data.protocol import check_protocol_data, load_protocol
+
+    out, _ = data
+    proto = load_protocol(out / "protocol.yaml")
+    check_protocol_data(proto)
+    for name in ("synth-seq1", "synth-seq2"):
+        shipped = load_protocol(name)
+        assert [e.name for e in shipped.environments] == [
+            synth.DOMAINS[d].environment for d in synth.PROTOCOLS[name]]
+
+
+def test_deterministic_and_resumable(data, tmp_path):
+    out, summaries = data
+    again = synth.generate_domain("hankou-like", out, "tiny", seed=3, progress=False)
+    assert again["written"] == 0 and again["skipped"] == summaries["hankou-like"]["submaps"]
+    victim = sorted((out / "hankou-like").glob("runs/*/pointcloud/*.npy"))[3]
+    victim.unlink()
+    assert synth.generate_domain("hankou-like", out, "tiny", seed=3, progress=False)["written"] == 1
+    other = synth.generate_domain("hankou-like", tmp_path, "tiny", seed=3, progress=False)
+    assert other["written"] == summaries["hankou-like"]["submaps"]
+    a = sorted(p.relative_to(out) for p in (out / "hankou-like").rglob("*") if p.is_file())
+    b = sorted(p.relative_to(tmp_path) for p in (tmp_path / "hankou-like").rglob("*") if p.is_file())
+    assert a == b
+    for rel in a:
+        assert (out / rel).read_bytes() == (tmp_path / rel).read_bytes(), rel
+    with pytest.raises(ConfigError, match="seed"):   # another seed into the same folder
+        synth.generate_domain("hankou-like", tmp_path, "tiny", seed=4, progress=False)
+
+
+def test_bad_input(tmp_path):
+    with pytest.raises(ConfigError, match="oxford-like"):
+        synth.generate_domain("mars-like", tmp_path)
+    with pytest.raises(ConfigError, match="synth-seq1"):
+        synth.generate_protocol("synth-seq9", tmp_path, "tiny")
+    with pytest.raises(ConfigError, match="tiny"):
+        synth.generate_domain("oxford-like", tmp_path, scale="huge")
+    with pytest.raises(ConfigError, match="allows at most"):
+        synth.plan_domain("oxford-like", {"train_submaps": 10_000_000})
+    with pytest.raises(ConfigError, match="too few"):
+        synth.plan_domain("dcc-like", {"single_submaps": 5})
+    with pytest.raises(ConfigError, match="field of view"):
+        SpinningLidar("flat", 0.0, 0.0, 16)
+    with pytest.raises(ConfigError, match="field of view"):
+        Rosette("blind", fov=0.0)
+    from lifelongpr.cli import main
+
+    assert main(["generate", "--domain", "mars-like", "--out", str(tmp_path)]) == 2
+
+
+def test_casters_agree():
+    world = synth.build_world("urban", 5, 400.0)
+    prims = world.session(0)
+    rng = np.random.default_rng(0)
+    start = np.array([*world.route[0], 1.8]) + np.array([3.0, 3.0, 0.0])
+    dirs = rng.normal(size=(3000, 3))
+    dirs[:, 2] = -np.abs(dirs[:, 2]) * 0.3
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    origins = np.repeat(start[None], len(dirs), 0)
+    dn, ln = NumpyCaster(prims).cast(origins, dirs, 80.0)
+    assert (ln == synth.world.GROUND).any() and (ln == synth.world.BUILDING).any()
+    if not embree_available():
+        pytest.skip("embreex not installed")
+    de, le = EmbreeCaster(prims).cast(origins, dirs, 80.0)
+    both = np.isfinite(dn) & np.isfinite(de)
+    assert both.mean() > 0.8 * np.isfinite(dn).mean()
+    # canopies are meshed (80 faces) for Embree: compare the exact primitives only
+    exact = both & (ln != synth.world.FOLIAGE) & (le != synth.world.FOLIAGE)
+    assert np.mean(np.abs(dn[exact] - de[exact]) < 0.05) > 0.95
+    assert np.mean(ln[exact] == le[exact]) > 0.95
+
+
+def test_ground_removal_ignores_facades():
+    rng = np.random.default_rng(1)
+    ground = np.column_stack([rng.uniform(-20, 20, (3000, 2)), rng.normal(0, 0.02, 3000)])
+    facade = np.column_stack([np.full(6000, 4.0), rng.uniform(-20, 20, 6000), rng.uniform(0, 30, 6000)])
+    pts = np.concatenate([ground, facade])
+    keep = recipes.remove_ground(pts, rng, threshold=0.2)
+    assert keep[:3000].mean() < 0.02 and keep[3000:].mean() > 0.98
+    cloud, voxel = recipes.voxel_downsample_exact(pts, 4096, rng, start_voxel=0.05)
+    assert cloud.shape == (4096, 3) and voxel >= 0.05
+    few, _ = recipes.voxel_downsample_exact(pts[:500], 4096, rng)
+    assert few.shape == (4096, 3)
+
+
+def test_bev_descriptor():
+    rng = np.random.default_rng(2)
+    cloud = rng.uniform(-1, 1, (4096, 3))
+    d = synth.bev_descriptor(cloud)
+    assert d.ndim == 1 and math.isclose(float(np.linalg.norm(d)), 1.0, rel_tol=1e-9)
+    assert np.allclose(d, synth.bev_descriptor(cloud[rng.permutation(4096)]))
