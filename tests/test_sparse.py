@@ -1,0 +1,241 @@
+"""Sparse convolution backends against dense conv3d, against each other, and the helpers."""
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+from lifelongpr.errors import LifelongPRError
+from lifelongpr.models import sparse as sp
+
+BACKENDS = ["torch"]
+try:
+    sp.get_backend("spconv")
+    BACKENDS.append("spconv")
+except LifelongPRError:
+    pass
+
+
+@pytest.fixture(autouse=True)
+def two_threads():
+    old = torch.get_num_threads()
+    torch.set_num_threads(2)
+    yield
+    torch.set_num_threads(old)
+
+
+def random_set(batch=2, grid=8, density=0.3, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    occ = torch.rand(batch, grid, grid, grid, generator=g) < density
+    idx = occ.nonzero()
+    n = max(int((idx[:, 0] == b).sum()) for b in range(batch))
+    clouds = torch.zeros(batch, n, 3, dtype=torch.float64)
+    for b in range(batch):
+        p = idx[idx[:, 0] == b, 1:].double() + 0.5
+        clouds[b, : len(p)] = p
+        clouds[b, len(p):] = p[0]
+    return sp.quantize(clouds, 1.0).cset
+
+
+def to_dense(feats, cset, grid):
+    c = cset.coords.clone()
+    c[:, 1:] = torch.div(c[:, 1:], cset.stride, rounding_mode="floor")
+    d = torch.zeros(cset.batch_size, grid, grid, grid, feats.shape[1], dtype=feats.dtype)
+    d = d.index_put((c[:, 0], c[:, 1], c[:, 2], c[:, 3]), feats)
+    return d.permute(0, 4, 1, 2, 3)
+
+
+def at_sites(dense, cset):
+    c = cset.coords.clone()
+    c[:, 1:] = torch.div(c[:, 1:], cset.stride, rounding_mode="floor")
+    return dense.permute(0, 2, 3, 4, 1)[c[:, 0], c[:, 1], c[:, 2], c[:, 3]]
+
+
+def check_grads(sparse_out, dense_out, inputs):
+    g = torch.randn(sparse_out.shape, dtype=sparse_out.dtype, generator=torch.Generator().manual_seed(1))
+    ga = torch.autograd.grad((sparse_out * g).sum(), inputs)
+    gb = torch.autograd.grad((dense_out * g).sum(), inputs)
+    for a, b in zip(ga, gb):
+        torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-5)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("kernel", [1, 3, 5])
+def test_conv_stride1_matches_dense(backend, kernel):
+    cset = random_set()
+    cin, cout, grid = 3, 4, 8
+    f = torch.randn(len(cset), cin, dtype=torch.float64, requires_grad=True)
+    w = torch.randn(cout, cin, kernel, kernel, kernel, dtype=torch.float64, requires_grad=True)
+    weight = w.permute(2, 3, 4, 1, 0).reshape(kernel ** 3, cin, cout)
+    reps = 20 if backend == "spconv" else 1  # spconv's CPU scatter raced with 2 threads
+    for _ in range(reps):
+        y = sp.get_backend(backend).conv(sp.SparseTensor(f, cset), weight, kernel)
+        ref = at_sites(F.conv3d(to_dense(f, cset, grid), w, padding=kernel // 2), cset)
+        assert y.cset is cset
+        torch.testing.assert_close(y.feats, ref, atol=1e-5, rtol=1e-5)
+    check_grads(y.feats, ref, [f, w])
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_conv_kernel2_stride2_and_transposed_match_dense(backend):
+    cset = random_set(seed=3)
+    cin, cout, grid = 3, 5, 8
+    f = torch.randn(len(cset), cin, dtype=torch.float64, requires_grad=True)
+    w = torch.randn(cout, cin, 2, 2, 2, dtype=torch.float64, requires_grad=True)
+    weight = w.permute(2, 3, 4, 1, 0).reshape(8, cin, cout)
+    be = sp.get_backend(backend)
+    y = be.conv(sp.SparseTensor(f, cset), weight, 2, stride=2)
+    dense = F.conv3d(to_dense(f, cset, grid), w, stride=2)
+    # output set = the occupied 2x2x2 blocks
+    assert len(y.cset) == int((to_dense(torch.ones(len(cset), 1, dtype=torch.float64), cset, grid)
+                               .reshape(2, 1, 4, 2, 4, 2, 4, 2).sum((3, 5, 7)) > 0).sum())
+    assert y.stride == 2 and bool((y.coords[:, 1:] % 2 == 0).all())
+    ref = at_sites(dense, y.cset)
+    torch.testing.assert_close(y.feats, ref, atol=1e-5, rtol=1e-5)
+    check_grads(y.feats, ref, [f, w])
+
+    # transposed back onto the known finer set
+    h = torch.randn(len(y.cset), cout, dtype=torch.float64, requires_grad=True)
+    wt = torch.randn(cout, cin, 2, 2, 2, dtype=torch.float64, requires_grad=True)
+    weight_t = wt.permute(2, 3, 4, 0, 1).reshape(8, cout, cin)
+    z = be.conv(sp.SparseTensor(h, y.cset), weight_t, 2, stride=2, transposed=True)
+    assert z.cset is cset
+    ref_t = at_sites(F.conv_transpose3d(to_dense(h, y.cset, grid // 2), wt, stride=2), cset)
+    torch.testing.assert_close(z.feats, ref_t, atol=1e-5, rtol=1e-5)
+    check_grads(z.feats, ref_t, [h, wt])
+
+
+def test_strided_kernel3_matches_dense():
+    cset = random_set(seed=5)
+    f = torch.randn(len(cset), 2, dtype=torch.float64, requires_grad=True)
+    w = torch.randn(3, 2, 3, 3, 3, dtype=torch.float64, requires_grad=True)
+    weight = w.permute(2, 3, 4, 1, 0).reshape(27, 2, 3)
+    y = sp.get_backend("torch").conv(sp.SparseTensor(f, cset), weight, 3, stride=2)
+    ref = at_sites(F.conv3d(to_dense(f, cset, 8), w, stride=2, padding=1), y.cset)
+    torch.testing.assert_close(y.feats, ref, atol=1e-5, rtol=1e-5)
+
+
+def test_kernel_maps_are_cached_and_downsampling_shared():
+    cset = random_set()
+    a = sp.build_kernel_map(cset, cset, 3)
+    assert sp.build_kernel_map(cset, cset, 3) is a
+    assert cset.downsample(2) is cset.downsample(2)
+    assert cset.downsample(2).parent is cset
+
+
+def box_batch(batch=4, points=1024, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    pts = torch.rand(batch, points, 3, generator=g) * 2 - 1
+    face = torch.randint(0, 3, (batch, points), generator=g)
+    pts[torch.arange(batch)[:, None], torch.arange(points)[None, :], face] = \
+        torch.sign(pts[torch.arange(batch)[:, None], torch.arange(points)[None, :], face]) * 0.5
+    return pts
+
+
+@pytest.mark.skipif(len(BACKENDS) < 2, reason="spconv is not installed")
+def test_backends_agree_on_a_real_batch():
+    from lifelongpr.models.minkloc3d import MinkLoc3D
+
+    clouds = box_batch()
+    torch.manual_seed(0)
+    a = MinkLoc3D(backend="torch").double()
+    b = MinkLoc3D(backend="spconv").double()
+    b.load_state_dict(a.state_dict())
+    da, db = a(clouds.double()), b(clouds.double())
+    torch.testing.assert_close(da, db, atol=1e-9, rtol=1e-9)
+    da.square().sum().backward()
+    db.square().sum().backward()
+    for (name, pa), pb in zip(a.named_parameters(), b.parameters()):
+        torch.testing.assert_close(pa.grad, pb.grad, atol=1e-8, rtol=1e-6, msg=name)
+
+
+def test_spconv_fixes_are_applied():
+    if "spconv" not in BACKENDS:
+        pytest.skip("spconv is not installed")
+    from lifelongpr.models import sparse_spconv
+
+    sparse_spconv.apply_cpu_fixes()
+    if not torch.cuda.is_available():
+        assert sparse_spconv._ops.get_current_stream() == 0  # fix 1: no CUDA call in backward
+    coords = torch.tensor([[0, 4, 2, 6], [0, 2, 4, 6], [1, 0, 0, 2]], dtype=torch.int64).t().contiguous().t()
+    assert not coords.is_contiguous()
+    ind, shape = sparse_spconv._indices(coords, 2)
+    assert ind.dtype == torch.int32 and ind.is_contiguous()  # fix 3
+    assert ind[:, 1:].min() == 0 and shape == [3, 3, 3]
+
+
+def test_minkowski_backend_skips_cleanly():
+    try:
+        import MinkowskiEngine  # noqa: F401
+    except ImportError:
+        with pytest.raises(LifelongPRError, match="not installed"):
+            sp.get_backend("minkowski")
+        pytest.skip("MinkowskiEngine is not installed")
+
+
+def test_unknown_backend():
+    with pytest.raises(LifelongPRError, match="unknown"):
+        sp.get_backend("nope")
+
+
+def test_quantize_unique_matches_torch_unique_dim0():
+    g = torch.Generator().manual_seed(0)
+    clouds = torch.rand(3, 500, 3, generator=g) * 0.2 - 0.1
+    step = 0.01
+    x, inverse = sp.quantize(clouds, step, return_inverse=True)
+    grid = torch.floor(clouds.double() / step).long().reshape(-1, 3)
+    batch = torch.arange(3).repeat_interleave(500)
+    ref, ref_inv = torch.unique(torch.cat([batch[:, None], grid], 1), dim=0, return_inverse=True)
+    assert torch.equal(x.coords, ref)  # same rows, same (lexicographic) order
+    assert torch.equal(inverse, ref_inv)
+    assert torch.equal(x.feats, torch.ones(len(ref), 1))
+
+
+def test_quantize_mean_features_and_errors():
+    clouds = torch.tensor([[[0.001, 0.0, 0.0], [0.002, 0.0, 0.0], [0.5, 0.5, 0.5]]])
+    pf = torch.tensor([[[1.0], [3.0], [5.0]]], requires_grad=True)
+    x = sp.quantize(clouds, 0.01, point_features=pf)
+    assert x.feats.squeeze(1).tolist() == [2.0, 5.0]
+    x.feats.sum().backward()
+    assert pf.grad.squeeze().tolist() == [0.5, 0.5, 1.0]
+    with pytest.raises(LifelongPRError):
+        sp.quantize(torch.full((1, 2, 3), float("nan")), 0.01)
+    with pytest.raises(LifelongPRError):
+        sp.quantize(torch.zeros(1, 0, 3), 0.01)
+    with pytest.raises(LifelongPRError):
+        sp.quantize(torch.zeros(2, 3), 0.01)
+
+
+def test_gem_pooling_keeps_batch_order():
+    g = torch.Generator().manual_seed(0)
+    clouds = torch.rand(5, 200, 3, generator=g)
+    feats = torch.rand(5, 200, 4, generator=g)
+    pool = sp.GeMPooling()
+    x = sp.quantize(clouds, 0.05, point_features=feats)
+    out = pool(x)
+    perm = torch.tensor([3, 0, 4, 1, 2])
+    out_p = pool(sp.quantize(clouds[perm], 0.05, point_features=feats[perm]))
+    torch.testing.assert_close(out_p, out[perm])
+    # against a per-cloud reference
+    for b in range(5):
+        xb = sp.quantize(clouds[b:b + 1], 0.05, point_features=feats[b:b + 1])
+        ref = xb.feats.clamp(min=1e-6).pow(3).mean(0).pow(1 / 3)
+        torch.testing.assert_close(out[b], ref, atol=1e-6, rtol=1e-5)
+
+
+def test_bf16_autocast_close_to_fp32():
+    cset = random_set()
+    f = torch.randn(len(cset), 16, requires_grad=True)
+    conv = sp.SparseConv3d(16, 32, 3)
+    y32 = conv(sp.SparseTensor(f, cset)).feats
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        y16 = conv(sp.SparseTensor(f, cset)).feats
+    assert y16.dtype == torch.float32  # accumulated in fp32
+    torch.testing.assert_close(y16, y32, atol=0.05, rtol=0.05)
+    y16.sum().backward()
+    assert f.grad.dtype == torch.float32 and conv.weight.grad is not None
+
+
+def test_adding_tensors_of_different_sets_fails():
+    a, b = random_set(seed=1), random_set(seed=2)
+    with pytest.raises(LifelongPRError):
+        sp.SparseTensor(torch.ones(len(a), 1), a) + sp.SparseTensor(torch.ones(len(b), 1), b)
