@@ -1,0 +1,95 @@
+"""Backbone registry: ``create_model(name, **cfg)`` and the checkpoint spec of a model.
+
+Every backbone subclasses :class:`lifelongpr.models.base.Backbone`; its constructor keywords are its
+configuration, kept in ``model.config`` so :func:`model_from_spec` can rebuild it. The backbone
+classes are imported lazily (``minkloc3d`` and its sparse-convolution backends are optional weight).
+
+``seed`` is a registry keyword, not a backbone one: when given, the parameters are initialised from
+``torch.manual_seed(seed)`` inside a forked RNG (the global RNG state is left untouched), so the
+same seed gives the same initial weights.
+"""
+
+from __future__ import annotations
+
+import importlib
+import inspect
+
+import torch
+
+from ..errors import CheckpointError, ConfigError, LifelongPRError
+from .base import Backbone
+
+#: registry name -> (module, class)
+_MODELS = {
+    "pointnetvlad": ("lifelongpr.models.pointnetvlad", "PointNetVLAD"),
+    "minkloc3d": ("lifelongpr.models.minkloc3d", "MinkLoc3D"),
+    "patchaugnet": ("lifelongpr.models.patchaugnet", "PatchAugNet"),
+}
+MODEL_NAMES: tuple[str, ...] = tuple(_MODELS)
+
+
+def model_class(name: str) -> type[Backbone]:
+    """The backbone class registered as ``name`` (imported on first use)."""
+    if name not in _MODELS:
+        raise LifelongPRError(f"unknown model {name!r}; valid models: {', '.join(MODEL_NAMES)}")
+    module, cls = _MODELS[name]
+    return getattr(importlib.import_module(module), cls)
+
+
+def _check_kwargs(name: str, cls: type, cfg: dict) -> None:
+    params = inspect.signature(cls.__init__).parameters
+    if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values()):
+        return
+    valid = [k for k, p in params.items() if k != "self"
+             and p.kind in (inspect.Parameter.POSITIONAL_OR_KEYWORD, inspect.Parameter.KEYWORD_ONLY)]
+    for key in cfg:
+        if key not in valid:
+            raise ConfigError(f"model {name!r}: unknown option {key!r}; valid options: "
+                              f"{', '.join(valid) or '(none)'}")
+
+
+def create_model(name: str, seed: int | None = None, **cfg) -> Backbone:
+    """Build the backbone registered as ``name`` with keyword configuration ``cfg``."""
+    cls = model_class(name)
+    _check_kwargs(name, cls, cfg)
+    if seed is None:
+        return cls(**cfg)
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(int(seed))
+        return cls(**cfg)
+
+
+def model_spec(model: Backbone) -> dict:
+    """``{"name", "config", "version"}``: plain values that rebuild ``model`` (without its weights)."""
+    if not isinstance(model, Backbone) or model.name not in _MODELS:
+        raise LifelongPRError(f"model_spec: not a registered backbone: {type(model).__name__}")
+    return {"name": model.name, "config": dict(model.config),
+            "version": int(getattr(type(model), "spec_version", 1))}
+
+
+def model_from_spec(spec: dict, expected_name: str | None = None) -> Backbone:
+    """Rebuild a backbone from :func:`model_spec`'s dict.
+
+    Raises :class:`CheckpointError` for a malformed spec, a spec of another backbone than
+    ``expected_name``, or one written by another spec version of the backbone.
+    """
+    if not isinstance(spec, dict) or not {"name", "config", "version"} <= set(spec):
+        raise CheckpointError(f"model spec: expected a dict with name, config and version, got {spec!r}")
+    name = spec["name"]
+    if expected_name is not None and name != expected_name:
+        raise CheckpointError(f"model spec: checkpoint holds a {name!r} model, expected {expected_name!r}")
+    if name not in _MODELS:
+        raise CheckpointError(f"model spec: unknown model {name!r}; valid models: {', '.join(MODEL_NAMES)}")
+    cls = model_class(name)
+    version = int(getattr(cls, "spec_version", 1))
+    if spec["version"] != version:
+        raise CheckpointError(f"model spec: {name!r} checkpoint has version {spec['version']!r}, "
+                              f"this code reads version {version}")
+    if not isinstance(spec["config"], dict):
+        raise CheckpointError(f"model spec: config must be a dict, got {type(spec['config']).__name__}")
+    try:
+        return create_model(name, **spec["config"])
+    except CheckpointError:
+        raise
+    except LifelongPRError as exc:
+        raise CheckpointError(f"model spec: {exc}") from exc
