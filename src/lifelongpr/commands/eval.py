@@ -1,0 +1,54 @@
+"""``lifelongpr eval``: evaluate a trained model on a protocol's environments."""
+
+from __future__ import annotations
+
+import json
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("--ckpt", required=True, help="a model.pt (or stage_N.pt) of a run directory")
+    parser.add_argument("--protocol", required=True)
+    parser.add_argument("--data-root", default=None)
+    parser.add_argument("--env", action="append", default=None,
+                        help="environment to evaluate (repeatable; default: all)")
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--precision", default="fp32", choices=["fp32", "bf16", "auto"])
+    parser.add_argument("--batch-size", type=int, default=32)
+    parser.add_argument("--quiet", action="store_true")
+
+
+def run(args) -> int:
+    from ..data.protocol import check_protocol_data, load_protocol
+    from ..engine.describe import compute_descriptors
+    from ..engine.devices import resolve_device, resolve_precision
+    from ..engine.evaluate import evaluate_environment
+    from ..engine.runner import load_trained_model
+
+    device = resolve_device(args.device)
+    precision = resolve_precision(args.precision, device)
+    model, _ = load_trained_model(args.ckpt, device)
+    protocol = load_protocol(args.protocol, args.data_root)
+    names = args.env or protocol.names
+    envs = [protocol.environment(n) for n in names]
+    check_protocol_data(protocol, names)
+    cache: dict = {}
+
+    def describe(paths, label):
+        return compute_descriptors(model, list(paths), device, args.batch_size, precision,
+                                   progress=None if args.quiet else label, cache=cache)
+
+    report = {}
+    for env in envs:
+        result = evaluate_environment(describe, env)
+        curves = [s["recall@N"] for s in result["sets"].values() if "recall@N" in s]
+        report[env.name] = {
+            "recall@1": result["recall@1"],
+            "recall@1%": result["recall@1%"],
+            "recall@N": [float(sum(c[i] for c in curves) / len(curves)) for i in range(len(curves[0]))]
+            if curves else None,
+            "sets": {k: {kk: vv for kk, vv in v.items() if kk != "recall@N"} for k, v in result["sets"].items()},
+        }
+        one = "n/a" if result["recall@1%"] is None else f"{result['recall@1%']:.2f}"
+        print(f"{env.name}: Recall@1 {result['recall@1']:.2f}  Recall@1% {one}")
+    print(json.dumps(report))
+    return 0

@@ -1,0 +1,27 @@
+"""``lifelongpr run``: one lifelong run of a method over a protocol's environments."""
+
+from __future__ import annotations
+
+import json
+
+from ._common import add_run_arguments, assemble_config
+
+
+def add_arguments(parser) -> None:
+    add_run_arguments(parser)
+    parser.add_argument("--resume", action="store_true",
+                        help="continue from DIR/checkpoint.pt (an unfinished run of the same "
+                             "configuration is also continued without it; a finished one is skipped)")
+
+
+def run(args) -> int:
+    from ..engine.runner import LifelongRun
+
+    cfg = assemble_config(args, args.method)
+    runner = LifelongRun(cfg, args.out, progress=not args.quiet)
+    if runner.status() == "finished":
+        print(f"{args.out}: finished run, skipped (delete it to run again)")
+    results = runner.run(resume=True if args.resume else None)
+    print((runner.out / "results.md").read_text())
+    print(json.dumps({"metrics": results["metrics"], "out": str(runner.out)}))
+    return 0

@@ -1,0 +1,25 @@
+"""``lifelongpr train``: train a backbone on one environment (a one-stage run of ``ft``)."""
+
+from __future__ import annotations
+
+import json
+
+from ._common import add_run_arguments, assemble_config
+
+
+def add_arguments(parser) -> None:
+    add_run_arguments(parser, method=False)
+    parser.add_argument("--env", required=True, help="the protocol's environment to train on")
+
+
+def run(args) -> int:
+    from ..engine.runner import LifelongRun
+
+    cfg = assemble_config(args, "ft")
+    runner = LifelongRun(cfg, args.out, environments=[args.env], progress=not args.quiet)
+    results = runner.run()
+    row = results["stages"][-1]
+    print(json.dumps({"environment": args.env, "recall@1": row["recall@1"][args.env],
+                      "recall@1%": row["recall@1%"][args.env],
+                      "model": str(runner.out / "model.pt"), "seconds": results["seconds"]}))
+    return 0

@@ -1,0 +1,4 @@
+# PointNetVLAD (19.8 M parameters).
+model:
+  backbone: pointnetvlad
+  params: {}

@@ -1,0 +1,48 @@
+"""Descriptors of submaps on disk, batched, for evaluation, memory features and map building."""
+
+from __future__ import annotations
+
+from typing import Callable, Sequence
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from .devices import autocast
+
+
+@torch.no_grad()
+def compute_descriptors(model: torch.nn.Module, paths: Sequence[str], device: torch.device,
+                        batch_size: int = 32, precision: str = "fp32",
+                        reader: Callable | None = None, progress: str | None = None,
+                        cache: dict | None = None) -> np.ndarray:
+    """(len(paths), d) float32 descriptors of the clouds at ``paths`` (model put in eval mode).
+
+    ``cache`` (path -> cloud array) avoids re-reading the same files stage after stage.
+    """
+    from ..data.clouds import read_cloud
+
+    reader = reader or read_cloud
+    was_training = model.training
+    model.eval()
+    out = []
+    try:
+        batches = range(0, len(paths), batch_size)
+        for start in tqdm(batches, desc=progress, leave=False, disable=progress is None):
+            clouds = []
+            for path in paths[start:start + batch_size]:
+                cloud = cache.get(path) if cache is not None else None
+                if cloud is None:
+                    cloud = reader(path)
+                    if cache is not None:
+                        cache[path] = cloud
+                clouds.append(torch.as_tensor(cloud, dtype=torch.float32))
+            batch = torch.stack(clouds).to(device)
+            with autocast(precision, device):
+                desc = model(batch)
+            out.append(desc.float().cpu().numpy())
+    finally:
+        model.train(was_training)
+    if not out:
+        return np.zeros((0, 256), dtype=np.float32)
+    return np.concatenate(out, axis=0)

@@ -1,0 +1,47 @@
+"""Evaluate a model on an environment with that environment's own protocol."""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import numpy as np
+
+from ..data.protocol import EnvironmentSpec
+
+
+def evaluate_environment(describe: Callable[[list[str], str], np.ndarray],
+                         env: EnvironmentSpec) -> dict:
+    """Recall of one environment: the mean over its evaluation sets.
+
+    ``describe(paths, label)`` returns the descriptors of the clouds at ``paths``. Multi-session sets
+    use the PointNetVLAD protocol, single-session sets the MulRan one (REFERENCE.md §1).
+    Returns ``recall@1``, ``recall@1%`` (None for single-session-only environments) and the per-set
+    results under ``sets``.
+    """
+    from ..data.benchmark import load_evaluation_sets
+    from ..evaluation import multisession_recall, singlesession_recall
+
+    per_set = {}
+    for spec in env.evaluation:
+        sets = load_evaluation_sets(spec.database, spec.query, root=env.root)
+        if spec.mode == "multi-session":
+            database = [describe(run.paths, f"{spec.name} db{i}") for i, run in enumerate(sets.database)]
+            queries = [describe(run.paths, f"{spec.name} q{i}") for i, run in enumerate(sets.queries)]
+            result = multisession_recall(database, queries, sets.true_neighbours)
+        else:
+            run = sets.database[0]
+            embeddings = describe(run.paths, spec.name)
+            th = env.thresholds
+            result = singlesession_recall(embeddings, run.positions, run.timestamps,
+                                          time_window=th.time_window, revisit_radius=th.revisit_radius,
+                                          false_positive_radius=th.false_positive_radius)
+        per_set[spec.name] = {k: (list(map(float, v)) if isinstance(v, (list, np.ndarray)) else
+                                  (float(v) if isinstance(v, (int, float, np.floating)) else v))
+                              for k, v in result.items()}
+    recall1 = float(np.mean([r["recall@1"] for r in per_set.values()]))
+    one_percent = [r["recall@1%"] for r in per_set.values() if "recall@1%" in r]
+    return {
+        "recall@1": recall1,
+        "recall@1%": float(np.mean(one_percent)) if one_percent else None,
+        "sets": per_set,
+    }

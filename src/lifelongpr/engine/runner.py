@@ -1,0 +1,392 @@
+"""A lifelong run: stages over a protocol's environments, evaluation, memory, checkpoints, resume.
+
+For each environment in order the runner trains with the method's strategy, evaluates every
+environment seen so far (row t of the recall matrix; the first environment is measured, never
+assumed), updates the replay memory and saves a checkpoint. ``DIR/checkpoint.pt`` is rewritten
+atomically after every epoch, so a run killed at any moment continues from its last epoch.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from ..config import RunConfig, to_dict
+from ..data.protocol import Protocol, check_protocol_data, load_protocol
+from ..errors import CheckpointError, ConfigError
+from .checkpoint import load_checkpoint, save_checkpoint
+from .devices import resolve_device, resolve_precision
+from .trainer import Trainer, derive_seed
+
+RESULTS_FILE = "results.json"
+CHECKPOINT_FILE = "checkpoint.pt"
+MODEL_FILE = "model.pt"
+# Keys that may differ between a run and its resumption without changing its results.
+RESUME_FREE_KEYS = {"device", "threads"}
+
+
+def method_names() -> list[str]:
+    from ..strategies import STRATEGIES
+
+    return sorted(STRATEGIES)
+
+
+def create_strategy(cfg: RunConfig):
+    from ..strategies import STRATEGIES
+
+    name = cfg.method.get("name")
+    if name not in STRATEGIES:
+        raise ConfigError(f"method.name: unknown method {name!r} (valid: {', '.join(sorted(STRATEGIES))})")
+    return STRATEGIES[name](cfg.method, cfg.train)
+
+
+def create_run_model(cfg: RunConfig, device: torch.device):
+    from ..models import create_model
+    from ..models.prompted import PromptedModel
+
+    torch.manual_seed(derive_seed(cfg.seed, 7919))
+    backbone = create_model(cfg.model.backbone, **cfg.model.params)
+    return PromptedModel(backbone).to(device)
+
+
+def prepare_model_for_state(model, state: dict, prompt_cfg: dict | None) -> None:
+    """Attach a prompt module before loading a state that has one."""
+    if any(key.startswith("prompt.") for key in state) and model.prompt is None:
+        model.add_prompt(**(prompt_cfg or {}))
+
+
+def _diff_keys(a, b, prefix="") -> list[str]:
+    if isinstance(a, dict) and isinstance(b, dict):
+        keys = []
+        for key in sorted(set(a) | set(b)):
+            if not prefix and key in RESUME_FREE_KEYS:
+                continue
+            keys += _diff_keys(a.get(key), b.get(key), f"{prefix}{key}.")
+        return keys
+    return [] if a == b else [prefix.rstrip(".")]
+
+
+def _json_default(obj):
+    if isinstance(obj, (np.floating, np.integer)):
+        return obj.item()
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, Path):
+        return str(obj)
+    raise TypeError(f"not JSON serialisable: {type(obj).__name__}")
+
+
+def write_json_atomic(path: Path, data) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(data, indent=2, default=_json_default))
+    os.replace(tmp, path)
+
+
+class LifelongRun:
+    """One run directory: ``config.json``, ``checkpoint.pt``, ``metrics.jsonl``, ``results.json``."""
+
+    def __init__(self, cfg: RunConfig, out_dir: str | Path, protocol: Protocol | None = None,
+                 environments: list[str] | None = None, progress: bool = True) -> None:
+        self.cfg = cfg
+        self.out = Path(out_dir)
+        self.protocol = protocol or load_protocol(cfg.protocol, cfg.data_root or None)
+        if environments is not None:
+            self.protocol = dataclasses.replace(
+                self.protocol, environments=[self.protocol.environment(n) for n in environments])
+        if not self.protocol.environments:
+            raise ConfigError(f"protocol {self.protocol.name}: no environment to train on")
+        self.progress = progress
+        self.device = resolve_device(cfg.device)
+        self.precision = resolve_precision(cfg.train.precision, self.device)
+        self.strategy = create_strategy(cfg)
+        self.config_dict = to_dict(cfg)
+
+    # ------------------------------------------------------------------------------------------
+
+    def status(self) -> str:
+        """``new``, ``finished`` or ``unfinished``."""
+        results = self.out / RESULTS_FILE
+        if results.is_file():
+            try:
+                if json.loads(results.read_text()).get("status") == "finished":
+                    return "finished"
+            except json.JSONDecodeError:
+                pass
+        if (self.out / CHECKPOINT_FILE).is_file():
+            return "unfinished"
+        return "new"
+
+    def check_same_config(self) -> None:
+        path = self.out / "config.json"
+        if not path.is_file():
+            return
+        stored = json.loads(path.read_text())
+        differ = _diff_keys(stored.get("config", {}), self.config_dict)
+        if stored.get("environments") != self.protocol.names:
+            differ.append("protocol.environments")
+        if differ:
+            raise ConfigError(f"{self.out}: holds a run of another configuration (keys that differ: "
+                              f"{', '.join(differ)}); use another --out or the same settings")
+
+    def run(self, resume: bool | None = None) -> dict:
+        """Run (or continue) the whole sequence; returns the results dictionary.
+
+        ``resume=None`` continues an unfinished run of the same configuration and skips a finished
+        one; ``resume=True`` insists on a checkpoint to continue from.
+        """
+        self.check_same_config()
+        status = self.status()
+        if status == "finished":
+            return json.loads((self.out / RESULTS_FILE).read_text())
+        if resume and status != "unfinished":
+            raise CheckpointError(f"{self.out}: --resume given but there is no checkpoint to resume")
+        check_protocol_data(self.protocol)
+        self.out.mkdir(parents=True, exist_ok=True)
+        write_json_atomic(self.out / "config.json",
+                          {"config": self.config_dict, "environments": self.protocol.names,
+                           "protocol": self.protocol.to_dict()})
+        if self.cfg.threads > 0:
+            torch.set_num_threads(self.cfg.threads)
+        state = load_checkpoint(self.out / CHECKPOINT_FILE) if status == "unfinished" else None
+        return self._run(state)
+
+    # ------------------------------------------------------------------------------------------
+
+    def _run(self, state: dict | None) -> dict:
+        from ..data.benchmark import load_training_tuples
+        from ..data.loader import TrainingSource
+        from ..evaluation import RecallMatrix
+        from ..memory import ReplayMemory, SelectionPolicy
+        from ..strategies.base import StageContext
+        from .describe import compute_descriptors
+        from .evaluate import evaluate_environment
+
+        cfg, envs = self.cfg, self.protocol.environments
+        names = self.protocol.names
+        T = len(envs)
+        model = create_run_model(cfg, self.device)
+        memory = ReplayMemory(k_total=cfg.memory.k_total)
+        mcfg = cfg.memory
+        policy = SelectionPolicy(select=mcfg.select, forget=mcfg.forget, infoq=mcfg.infoq, tau=mcfg.tau,
+                                 alpha=mcfg.alpha, gamma=mcfg.gamma, eps=mcfg.eps, d_thr=mcfg.d_thr)
+        prompt_cfg = self._prompt_cfg()
+        matrix: list[list[float | None]] = [[None] * T for _ in range(T)]
+        stages: list[dict] = []
+        stage, phase_index, phase_state = 0, 0, None
+        stage_start_state = None
+        if state is not None:
+            stage, phase_index = int(state["stage"]), int(state["phase"])
+            phase_state = state.get("phase_state")
+            matrix = state["recall_matrix"]
+            stages = state["stages"]
+            memory.load_state_dict(state["memory"])
+            stage_start_state = state.get("stage_start_model")
+            if stage_start_state is not None:
+                prepare_model_for_state(model, stage_start_state, prompt_cfg)
+                model.load_state_dict(stage_start_state)
+            self.strategy.load_state_dict(state.get("strategy", {}))
+
+        train_cache: dict = {}
+        eval_cache: dict = {}
+        trainer = Trainer(cfg.train, cfg.seed, metrics_path=self.out / "metrics.jsonl",
+                          progress=self.progress, cloud_cache=train_cache)
+        tuples_by_env: dict[str, list] = {}
+
+        def tuples_of(index: int):
+            env = envs[index]
+            if env.name not in tuples_by_env:
+                tuples_by_env[env.name] = load_training_tuples(env.train, root=env.root)
+            return tuples_by_env[env.name]
+
+        def describe(paths, label):
+            return compute_descriptors(model, list(paths), self.device, cfg.train.eval_batch_size,
+                                       self.precision, progress=label if self.progress else None,
+                                       cache=eval_cache)
+
+        stage_bar = tqdm(range(T), desc=f"{cfg.method.get('name')} {self.protocol.name}",
+                         disable=not self.progress, initial=stage)
+        while stage < T:
+            env = envs[stage]
+            started = time.perf_counter()
+            if stage_start_state is None:
+                stage_start_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
+            ctx = StageContext(stage=stage, env=env.name, model=model, device=self.device,
+                               precision=self.precision)
+            # seeded here so a fresh prompt module (LifelongPR) is initialised the same way whether
+            # the run reached this stage directly or resumed from the stage-boundary checkpoint
+            torch.manual_seed(derive_seed(cfg.seed, stage, 31))
+            self.strategy.before_stage(ctx)
+            if state is not None and state.get("model") is not None:
+                # resuming inside this stage: the teacher above came from the stage-start weights
+                prepare_model_for_state(model, state["model"], prompt_cfg)
+                model.load_state_dict(state["model"])
+                self.strategy.load_state_dict(state.get("strategy", {}))
+            state = None
+
+            sources = []
+            if self.strategy.trains_on_all_seen:
+                for i in range(stage + 1):
+                    sources.append(TrainingSource(envs[i].name, tuples_of(i), is_replay=False))
+            else:
+                sources.append(TrainingSource(env.name, tuples_of(stage), is_replay=False))
+                if self.strategy.uses_memory and len(memory) > 0:
+                    sources.append(TrainingSource("replay", memory.replay_tuples(), is_replay=True))
+
+            phases = self.strategy.phases(stage)
+            while phase_index < len(phases):
+                phase = phases[phase_index]
+
+                def checkpoint(trainer_state, _stage=stage, _phase=phase_index):
+                    self._save(stage=_stage, phase=_phase, phase_state=trainer_state, model=model,
+                               matrix=matrix, stages=stages, memory=memory,
+                               stage_start=stage_start_state)
+
+                trainer.run_phase(ctx, self.strategy, phase, phase_index, sources, phase_state,
+                                  on_epoch_end=checkpoint)
+                phase_index += 1
+                phase_state = None
+            train_seconds = time.perf_counter() - started
+
+            # evaluate every environment seen so far: row `stage` of the recall matrix
+            eval_started = time.perf_counter()
+            row, one_percent, details = {}, {}, {}
+            model.eval()
+            for e in range(stage + 1):
+                result = evaluate_environment(describe, envs[e])
+                matrix[stage][e] = result["recall@1"]
+                row[envs[e].name] = result["recall@1"]
+                one_percent[envs[e].name] = result["recall@1%"]
+                details[envs[e].name] = result["sets"]
+            eval_seconds = time.perf_counter() - eval_started
+
+            # update the replay memory with this environment
+            memory_seconds = 0.0
+            if self.strategy.uses_memory and stage < T - 1:
+                mem_started = time.perf_counter()
+                tuples = tuples_of(stage)
+                features = None
+                if mcfg.select == "greedy" or mcfg.forget == "greedy" or mcfg.infoq:
+                    features = self._memory_features(model, describe, tuples)
+                rng = np.random.default_rng(derive_seed(cfg.seed, stage, 104729))
+                memory.update(env.name, tuples, policy, features=features, rng=rng)
+                memory_seconds = time.perf_counter() - mem_started
+
+            stages.append({
+                "stage": stage, "environment": env.name, "recall@1": row, "recall@1%": one_percent,
+                "evaluation": details, "train_seconds": train_seconds, "eval_seconds": eval_seconds,
+                "memory_seconds": memory_seconds,
+                "seconds": train_seconds + eval_seconds + memory_seconds,
+                "memory_quotas": dict(memory.quotas) if self.strategy.uses_memory else {},
+            })
+            summary = ", ".join(f"{k} {v:.1f}" for k, v in row.items())
+            tqdm.write(f"[{cfg.method.get('name')}] stage {stage + 1}/{T} {env.name}: R@1 {summary} "
+                       f"({train_seconds:.0f}s train, {eval_seconds:.0f}s eval)")
+            stage += 1
+            phase_index = 0
+            stage_start_state = None
+            self._save(stage=stage, phase=0, phase_state=None, model=model, matrix=matrix,
+                       stages=stages, memory=memory, stage_start=None)
+            self._save_model(model, self.out / f"stage_{stage - 1}.pt", names[:stage])
+            stage_bar.update(1)
+        stage_bar.close()
+
+        recall = RecallMatrix(names, matrix)
+        metrics = recall.metrics(forgetting="paper")
+        metrics["F_published"] = recall.metrics(forgetting="published")["F"]
+        self._save_model(model, self.out / MODEL_FILE, names)
+        results = {
+            "status": "finished",
+            "protocol": self.protocol.name,
+            "method": cfg.method.get("name"),
+            "backbone": cfg.model.backbone,
+            "seed": cfg.seed,
+            "environments": names,
+            "recall_matrix": matrix,
+            "metrics": metrics,
+            "stages": stages,
+            "seconds": float(sum(s["seconds"] for s in stages)),
+            "precision": self.precision,
+            "config": self.config_dict,
+        }
+        write_json_atomic(self.out / RESULTS_FILE, results)
+        (self.out / "results.md").write_text(results_markdown(results))
+        return results
+
+    # ------------------------------------------------------------------------------------------
+
+    def _prompt_cfg(self) -> dict:
+        params = getattr(self.strategy, "params", None)
+        if params is not None and hasattr(params, "num_prompts"):
+            return {"num_prompts": params.num_prompts, "dim": params.prompt_width}
+        return {}
+
+    def _memory_features(self, model, describe, tuples) -> np.ndarray:
+        """The current model's L2-normalised descriptors of the environment's training submaps."""
+        if self.cfg.memory.features == "position":
+            return np.asarray([t.position for t in tuples], dtype=np.float64)
+        features = describe([t.path for t in tuples], "memory features").astype(np.float64)
+        norms = np.linalg.norm(features, axis=1, keepdims=True)
+        return features / np.maximum(norms, 1e-12)
+
+    def _save(self, *, stage, phase, phase_state, model, matrix, stages, memory, stage_start) -> None:
+        save_checkpoint(self.out / CHECKPOINT_FILE, {
+            "stage": stage, "phase": phase, "phase_state": phase_state,
+            "model": model.state_dict() if phase_state is not None else None,
+            "stage_start_model": stage_start if phase_state is not None else
+            {k: v.detach().clone() for k, v in model.state_dict().items()},
+            "strategy": self.strategy.state_dict(),
+            "recall_matrix": matrix, "stages": stages, "memory": memory.state_dict(),
+            "rng": {"torch": torch.get_rng_state(), "numpy": list(map(int, np.random.get_state()[1][:4]))},
+            "config": self.config_dict,
+        })
+
+    def _save_model(self, model, path: Path, environments: list[str]) -> None:
+        from ..models.registry import model_spec
+
+        save_checkpoint(path, {
+            "kind": "model", "model": model_spec(model.backbone), "state": model.state_dict(),
+            "prompt": self._prompt_cfg() if model.prompt is not None else None,
+            "environments": environments, "protocol": self.protocol.name,
+            "method": self.cfg.method.get("name"), "config": self.config_dict,
+        })
+
+
+def load_trained_model(path: str | Path, device: str | torch.device = "cpu"):
+    """Rebuild a ``PromptedModel`` from a ``model.pt`` / ``stage_N.pt`` file."""
+    from ..models.prompted import PromptedModel
+    from ..models.registry import model_from_spec
+
+    state = load_checkpoint(path)
+    if state.get("kind") != "model":
+        raise CheckpointError(f"{path}: not a model checkpoint (a run's checkpoint.pt? use model.pt)")
+    backbone = model_from_spec(state["model"])
+    model = PromptedModel(backbone)
+    prepare_model_for_state(model, state["state"], state.get("prompt"))
+    try:
+        model.load_state_dict(state["state"])
+    except RuntimeError as exc:
+        raise CheckpointError(f"{path}: weights do not fit the {state['model'].get('name')} model ({exc})") from None
+    model.to(device).eval()
+    return model, state
+
+
+def results_markdown(results: dict) -> str:
+    names = results["environments"]
+    lines = [f"# {results['method']} on {results['protocol']} ({results['backbone']}, seed {results['seed']})",
+             "", "Recall@1 (%) after each stage (rows) on each environment (columns).", "",
+             "| after stage | " + " | ".join(names) + " |", "|---" * (len(names) + 1) + "|"]
+    for t, row in enumerate(results["recall_matrix"]):
+        cells = ["" if v is None else f"{v:.2f}" for v in row]
+        lines.append(f"| {t + 1} {names[t]} | " + " | ".join(cells) + " |")
+    m = results["metrics"]
+    lines += ["", "| mIR@1 | mR@1 | F | F (published code) |", "|---|---|---|---|",
+              f"| {m['mIR@1']:.2f} | {m['mR@1']:.2f} | {m['F']:.2f} | {m['F_published']:.2f} |", "",
+              f"Wall time: {results['seconds']:.0f} s."]
+    return "\n".join(lines) + "\n"

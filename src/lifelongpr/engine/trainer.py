@@ -1,0 +1,147 @@
+"""The one training loop of the house: epochs of batches for one phase of one stage.
+
+Strategies plug in through hooks (``lifelongpr.strategies.base``). Randomness is derived from
+(seed, stage, phase, epoch) at the start of every epoch, so a run resumed from an end-of-epoch
+checkpoint draws exactly the batches and augmentations the uninterrupted run drew.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from ..config import TrainConfig
+from ..strategies.base import Phase, StageContext, Strategy
+from .devices import autocast
+
+
+def derive_seed(*parts: int) -> int:
+    """A 63-bit seed mixed from integers (stable across processes, unlike ``hash``)."""
+    return int(np.random.SeedSequence([int(p) for p in parts]).generate_state(2, np.uint64)[0] >> 1)
+
+
+def set_phase_trainable(model: torch.nn.Module, phase: Phase) -> None:
+    """Freeze what the phase does not train and put frozen parts in eval mode (no BN drift)."""
+    backbone, prompt = model.backbone, getattr(model, "prompt", None)
+    train_backbone = phase.trainable in ("all", "backbone")
+    train_prompt = phase.trainable in ("all", "prompt")
+    for p in backbone.parameters():
+        p.requires_grad_(train_backbone)
+    backbone.train(train_backbone)
+    if prompt is not None:
+        for p in prompt.parameters():
+            p.requires_grad_(train_prompt)
+        prompt.train(train_prompt)
+
+
+def build_optimizer(params: list[torch.nn.Parameter], phase: Phase) -> torch.optim.Optimizer:
+    if phase.optimizer == "adam":
+        return torch.optim.Adam(params, lr=phase.lr, weight_decay=phase.weight_decay)
+    if phase.optimizer == "sgd":
+        return torch.optim.SGD(params, lr=phase.lr, momentum=phase.momentum,
+                               weight_decay=phase.weight_decay)
+    raise ValueError(f"phase {phase.name}: unknown optimiser {phase.optimizer!r}")
+
+
+class Trainer:
+    """Runs the epochs of one phase; the runner owns stages, evaluation and checkpoints."""
+
+    def __init__(self, train_cfg: TrainConfig, seed: int, metrics_path: Path | None = None,
+                 progress: bool = True, cloud_cache: dict | None = None) -> None:
+        self.cfg = train_cfg
+        self.seed = seed
+        self.metrics_path = metrics_path
+        self.progress = progress
+        self.cloud_cache = cloud_cache if cloud_cache is not None else {}
+
+    def _log(self, record: dict) -> None:
+        if self.metrics_path is None:
+            return
+        self.metrics_path.parent.mkdir(parents=True, exist_ok=True)
+        with open(self.metrics_path, "a") as handle:
+            handle.write(json.dumps(record) + "\n")
+
+    def run_phase(self, ctx: StageContext, strategy: Strategy, phase: Phase, phase_index: int,
+                  sources: list, state: dict | None,
+                  on_epoch_end: Callable[[dict], None]) -> None:
+        """Train ``phase`` from the epoch recorded in ``state`` (None: from the start).
+
+        ``on_epoch_end(trainer_state)`` receives the optimiser, scheduler and batch-expansion
+        state after every epoch so the runner can checkpoint it.
+        """
+        from ..data.augmentation import train_transform
+        from ..data.loader import BatchExpansion, PairBatchSampler, TrainingSet
+
+        model = ctx.model
+        set_phase_trainable(model, phase)
+        params = [p for p in model.parameters() if p.requires_grad]
+        params += strategy.extra_trainable(phase)
+        if not params:
+            raise ValueError(f"phase {phase.name}: nothing to train")
+        optimizer = build_optimizer(params, phase)
+        scheduler = torch.optim.lr_scheduler.MultiStepLR(optimizer, milestones=phase.milestones,
+                                                         gamma=phase.lr_gamma)
+        expansion = BatchExpansion(initial=self.cfg.batch_size, limit=self.cfg.batch_size_limit,
+                                   rate=self.cfg.batch_expansion_rate,
+                                   threshold=self.cfg.batch_expansion_threshold)
+        start_epoch = 0
+        if state is not None:
+            optimizer.load_state_dict(state["optimizer"])
+            scheduler.load_state_dict(state["scheduler"])
+            expansion.load_state_dict(state["expansion"])
+            start_epoch = int(state["epoch"])
+
+        training_set = TrainingSet(sources, cache=self.cloud_cache)
+        strategy.before_phase(ctx, phase, training_set)
+        for epoch in range(start_epoch, phase.epochs):
+            epoch_seed = derive_seed(self.seed, ctx.stage, phase_index, epoch)
+            torch.manual_seed(epoch_seed)
+            generator = torch.Generator().manual_seed(epoch_seed)
+            sampler = PairBatchSampler(sources, batch_size=expansion.batch_size, seed=epoch_seed,
+                                       replay_fraction=strategy.replay_fraction,
+                                       batches_per_epoch=self.cfg.batches_per_epoch)
+            training_set.cloud_transform, training_set.batch_transform = train_transform(
+                self.cfg.augment, generator)
+            totals: dict[str, float] = {}
+            count = 0
+            started = time.perf_counter()
+            batches = tqdm(sampler, desc=f"stage {ctx.stage} {ctx.env} {phase.name} "
+                           f"epoch {epoch + 1}/{phase.epochs}", leave=False, disable=not self.progress)
+            for pairs in batches:
+                batch = training_set.batch(pairs).to(ctx.device)
+                strategy.before_batch(ctx, phase, epoch)
+                optimizer.zero_grad(set_to_none=True)
+                with autocast(ctx.precision, ctx.device):
+                    loss, stats = strategy.batch_loss(ctx, phase, batch, epoch)
+                if not torch.isfinite(loss):
+                    raise FloatingPointError(f"stage {ctx.stage} {phase.name} epoch {epoch + 1}: "
+                                             f"loss is {float(loss)}")
+                if loss.requires_grad:
+                    loss.backward()
+                    if self.cfg.grad_clip > 0:
+                        torch.nn.utils.clip_grad_norm_(params, self.cfg.grad_clip)
+                    optimizer.step()
+                strategy.after_batch(ctx, phase, batch, epoch)
+                stats["loss"] = float(loss.detach())
+                for key, value in stats.items():
+                    if isinstance(value, (int, float)) and math.isfinite(value):
+                        totals[key] = totals.get(key, 0.0) + float(value)
+                count += 1
+                batches.set_postfix(loss=f"{stats['loss']:.4f}", bs=expansion.batch_size)
+            scheduler.step()
+            means = {k: v / max(count, 1) for k, v in totals.items()}
+            record = {"stage": ctx.stage, "env": ctx.env, "phase": phase.name, "epoch": epoch + 1,
+                      "batches": count, "batch_size": expansion.batch_size,
+                      "seconds": time.perf_counter() - started, **means}
+            if strategy.uses_batch_expansion() and "active_fraction" in means:
+                expansion.update(means["active_fraction"])
+            self._log(record)
+            on_epoch_end({"epoch": epoch + 1, "optimizer": optimizer.state_dict(),
+                          "scheduler": scheduler.state_dict(), "expansion": expansion.state_dict()})

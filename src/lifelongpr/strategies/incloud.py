@@ -1,0 +1,41 @@
+"""InCloud (Knights et al. 2022): replay mixed into the new data plus structure-aware distillation.
+
+The teacher is a frozen copy of the previous stage's model, kept in eval mode; the distillation
+weight is ``lambda_kd * w(epoch)`` with InCloud's relaxation schedule (REFERENCE.md §2).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from ..losses.distillation import relaxation_weight, structure_distillation
+from .base import Phase, StageContext, Strategy
+
+
+class InCloud(Strategy):
+    name = "incloud"
+    uses_memory = True
+    replay_fraction = None  # the memory is mixed into the new data and drawn uniformly
+
+    @dataclass
+    class Params:
+        name: str = "incloud"
+        lambda_kd: float = 110.0
+        relaxation: bool = True
+
+    def before_stage(self, ctx: StageContext) -> None:
+        if ctx.stage > 0:
+            ctx.teacher = self.make_teacher(ctx.model)
+
+    def batch_loss(self, ctx: StageContext, phase: Phase, batch, epoch: int):
+        embeddings = ctx.model(batch.clouds, use_prompt=phase.use_prompt)
+        loss, stats = self.triplet_term(embeddings, batch)
+        if ctx.teacher is not None and self.params.lambda_kd > 0:
+            with_teacher = ctx.teacher(batch.clouds, use_prompt=False).detach()
+            kd = structure_distillation(embeddings.float(), with_teacher.float())
+            weight = self.params.lambda_kd * (
+                relaxation_weight(epoch, phase.epochs) if self.params.relaxation else 1.0)
+            loss = loss + weight * kd
+            stats["kd"] = float(kd.detach())
+            stats["kd_weight"] = float(weight)
+        return loss, stats

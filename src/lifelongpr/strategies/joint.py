@@ -1,0 +1,16 @@
+"""Joint: train on the union of every environment seen so far (the upper bound, no memory limit)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from .base import Strategy
+
+
+class Joint(Strategy):
+    name = "joint"
+    trains_on_all_seen = True
+
+    @dataclass
+    class Params:
+        name: str = "joint"

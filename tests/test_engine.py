@@ -1,0 +1,170 @@
+"""The lifelong run engine end to end on tiny synthetic data: results, resume, bad input."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+from lifelongpr.cli import main
+from lifelongpr.engine.checkpoint import load_checkpoint, save_checkpoint
+from lifelongpr.errors import CheckpointError
+
+# Small enough for CI: every stage trains a couple of batches of 8 clouds.
+FAST = ["train.epochs=2", "train.milestones=[1]", "train.batch_size=8", "train.batch_size_limit=8",
+        "train.batches_per_epoch=2", "train.eval_batch_size=16", "memory.k_total=8"]
+
+
+@pytest.fixture(scope="module")
+def protocol(tmp_path_factory):
+    from lifelongpr.data.synth import generate_protocol
+
+    out = tmp_path_factory.mktemp("synth")
+    summary = generate_protocol("synth-seq1", out, scale="tiny", seed=0, progress=False)
+    return Path(summary["path"])
+
+
+def _run_args(protocol, method, out, extra=()):
+    args = ["run", "--protocol", str(protocol), "--method", method, "--backbone", "minkloc3d",
+            "--out", str(out), "--quiet"]
+    for item in FAST + list(extra):
+        args += ["--set", item]
+    return args
+
+
+def _two_env_protocol(protocol: Path, tmp_path: Path) -> Path:
+    """The first two environments of the tiny synth-seq1, data root unchanged."""
+    import yaml
+
+    data = yaml.safe_load(protocol.read_text())
+    data["environments"] = data["environments"][:2]
+    data["data_root"] = str(protocol.parent.resolve())
+    path = tmp_path / "two.yaml"
+    path.write_text(yaml.safe_dump(data))
+    return path
+
+
+@pytest.mark.parametrize("method", ["ft", "incloud", "ccl", "joint", "lifelongpr"])
+def test_every_method_runs_two_stages(protocol, tmp_path, method):
+    two = _two_env_protocol(protocol, tmp_path)
+    extra = ["method.prompt_epochs=1", "method.backbone_epochs=1"] if method == "lifelongpr" else []
+    if method == "ccl":
+        extra = ["method.negatives_first=16", "method.negatives_later=8"]
+    out = tmp_path / method
+    assert main(_run_args(two, method, out, extra)) == 0
+    results = json.loads((out / "results.json").read_text())
+    assert results["method"] == method and results["backbone"] == "minkloc3d"
+    assert results["environments"] == ["oxford", "dcc"]
+    R = results["recall_matrix"]
+    assert R[0][1] is None and all(isinstance(R[t][e], float) for t in range(2) for e in range(t + 1))
+    assert 0.0 <= R[0][0] <= 100.0  # measured, not assumed
+    assert set(results["metrics"]) >= {"mR@1", "mIR@1", "F", "F_published"}
+    assert len(results["stages"]) == 2 and results["stages"][0]["seconds"] > 0
+    assert (out / "results.md").is_file() and (out / "model.pt").is_file()
+    state = load_checkpoint(out / "checkpoint.pt")
+    if method in ("incloud", "lifelongpr", "ccl"):
+        # the memory was filled with the first environment after stage 1 and holds exactly k_total
+        quotas = results["stages"][0]["memory_quotas"]
+        assert sum(quotas.values()) == 8 and set(quotas) == {"oxford"}
+        assert state["memory"]
+    if method == "lifelongpr":
+        assert any(k.startswith("prompt.") for k in state["stage_start_model"])
+    # a finished run directory is skipped, not retrained
+    mtime = (out / "results.json").stat().st_mtime
+    assert main(_run_args(two, method, out, extra)) == 0
+    assert (out / "results.json").stat().st_mtime == mtime
+
+
+def test_resume_after_sigkill_matches_uninterrupted_run(protocol, tmp_path):
+    two = _two_env_protocol(protocol, tmp_path)
+    extra = ["train.epochs=3", "train.milestones=[2]"]
+    reference = tmp_path / "reference"
+    assert main(_run_args(two, "incloud", reference, extra)) == 0
+    expected = json.loads((reference / "results.json").read_text())["recall_matrix"]
+
+    killed = tmp_path / "killed"
+    cmd = [sys.executable, "-m", "lifelongpr.cli"] + _run_args(two, "incloud", killed, extra)
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    metrics = killed / "metrics.jsonl"
+    deadline = time.time() + 300
+    # kill it in the middle of the second stage (after at least one epoch of stage 2 is saved)
+    while time.time() < deadline and proc.poll() is None:
+        if metrics.is_file() and sum(1 for line in metrics.read_text().splitlines()
+                                     if json.loads(line)["stage"] == 1) >= 1:
+            # the epoch's metrics line is written just before its checkpoint: let that land
+            state = load_checkpoint(killed / "checkpoint.pt")
+            if state["phase_state"] is not None:
+                break
+        time.sleep(0.05)
+    assert proc.poll() is None, "the run finished before it could be killed"
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert not (killed / "results.json").exists()
+    state = load_checkpoint(killed / "checkpoint.pt")
+    assert state["stage"] == 1 and state["phase_state"] is not None
+
+    assert main(_run_args(two, "incloud", killed, extra) + ["--resume"]) == 0
+    resumed = json.loads((killed / "results.json").read_text())["recall_matrix"]
+    assert resumed == expected
+
+
+def test_resume_refuses_another_configuration(protocol, tmp_path, capsys):
+    two = _two_env_protocol(protocol, tmp_path)
+    out = tmp_path / "run"
+    assert main(_run_args(two, "ft", out)) == 0
+    code = main(_run_args(two, "ft", out, ["train.lr=0.01", "memory.tau=2"]) + ["--resume"])
+    assert code != 0
+    err = capsys.readouterr().err
+    assert "train.lr" in err and "memory.tau" in err
+
+
+def test_resume_without_checkpoint_is_an_error(protocol, tmp_path, capsys):
+    two = _two_env_protocol(protocol, tmp_path)
+    assert main(_run_args(two, "ft", tmp_path / "fresh") + ["--resume"]) != 0
+    assert "no checkpoint" in capsys.readouterr().err
+
+
+def test_unknown_method_and_backbone_list_valid(protocol, tmp_path, capsys):
+    assert main(_run_args(protocol, "sgd", tmp_path / "x")) != 0
+    assert "lifelongpr" in capsys.readouterr().err
+    args = _run_args(protocol, "ft", tmp_path / "y")
+    args[args.index("minkloc3d")] = "resnet"
+    assert main(args) != 0
+    assert "pointnetvlad" in capsys.readouterr().err
+
+
+def test_missing_environment_data(protocol, tmp_path, capsys):
+    import yaml
+
+    data = yaml.safe_load(protocol.read_text())
+    data["data_root"] = str(tmp_path / "nowhere")
+    path = tmp_path / "missing.yaml"
+    path.write_text(yaml.safe_dump(data))
+    assert main(_run_args(path, "ft", tmp_path / "z")) != 0
+    err = capsys.readouterr().err
+    assert "oxford" in err and "missing data file" in err
+
+
+def test_interrupted_checkpoint_write_keeps_previous(tmp_path, monkeypatch):
+    path = tmp_path / "ckpt.pt"
+    save_checkpoint(path, {"stage": 1, "w": torch.ones(3)})
+
+    def full_disk(*args, **kwargs):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(torch, "save", full_disk)
+    with pytest.raises(OSError):
+        save_checkpoint(path, {"stage": 2, "w": torch.zeros(3)})
+    monkeypatch.undo()
+    state = load_checkpoint(path)
+    assert state["stage"] == 1 and torch.equal(state["w"], torch.ones(3))
+    assert [p.name for p in tmp_path.iterdir()] == ["ckpt.pt"]
+    path.write_bytes(b"garbage")
+    with pytest.raises(CheckpointError, match="ckpt.pt"):
+        load_checkpoint(path)
