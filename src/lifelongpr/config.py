@@ -219,6 +219,10 @@ class TrainConfig:
     """One training phase's loop settings (shared by every strategy)."""
 
     epochs: int = 60
+    # epochs of the first stage (the base model) when > 0; later stages train `epochs`
+    first_stage_epochs: int = 0
+    # lr milestones of the first stage when given (defaults to `milestones`)
+    first_stage_milestones: typing.Optional[list[int]] = None
     batch_size: int = 16
     batch_size_limit: int = 256
     batch_expansion_rate: float = 1.4
@@ -263,6 +267,7 @@ class MemoryConfig:
 class RunConfig:
     """Everything a lifelong run (or a one-environment training) depends on."""
 
+    name: str = ""  # a label for reports (ablation variants); empty: the method's name
     seed: int = 0
     device: str = "cpu"
     threads: int = 0  # 0: leave torch's default

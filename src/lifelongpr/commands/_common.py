@@ -26,7 +26,8 @@ def add_run_arguments(parser: argparse.ArgumentParser, method: bool = True) -> N
 
 
 def assemble_config(args: argparse.Namespace, method: str) -> RunConfig:
-    """Defaults < configs/backbones/<b>.yaml < configs/methods/<m>.yaml < --config < flags < --set."""
+    """Defaults < configs/backbones/<b>.yaml < configs/methods/<m>.yaml < --config (and its
+    ``per_method.<m>`` section) < flags < --set."""
     from ..engine.runner import method_names
     from ..errors import ConfigError
     from ..models.registry import MODEL_NAMES
@@ -39,7 +40,13 @@ def assemble_config(args: argparse.Namespace, method: str) -> RunConfig:
     data = merge_dicts(data, read_yaml(resolve_config_file(args.backbone, "backbones")))
     data = merge_dicts(data, read_yaml(resolve_config_file(method, "methods")))
     if args.config:
-        data = merge_dicts(data, read_yaml(args.config))
+        extra = read_yaml(args.config)
+        # an experiment file may hold settings for only some methods under `per_method: {name: {...}}`
+        per_method = extra.pop("per_method", None) or {}
+        if not isinstance(per_method, dict):
+            raise ConfigError(f"{args.config}: per_method: expected a mapping of method name to settings")
+        data = merge_dicts(data, extra)
+        data = merge_dicts(data, per_method.get(method) or {})
     data["protocol"] = args.protocol
     if args.data_root:
         data["data_root"] = args.data_root

@@ -305,6 +305,7 @@ class LifelongRun:
             "status": "finished",
             "protocol": self.protocol.name,
             "method": cfg.method.get("name"),
+            "label": cfg.name or cfg.method.get("name"),
             "backbone": cfg.model.backbone,
             "seed": cfg.seed,
             "environments": names,

@@ -87,7 +87,8 @@ def _read_run(results: Path) -> Run:
     if not isinstance(stages, list):
         raise DataError(f"{results}: field 'stages' must be a list")
     return Run(path=results.parent, protocol=data["protocol"], backbone=data["backbone"],
-               method=data["method"], seed=seed, matrix=matrix, stages=stages, data=dict(data))
+               # a run's label (ablation variants of one method) groups it when present
+               method=data.get("label") or data["method"], seed=seed, matrix=matrix, stages=stages, data=dict(data))
 
 
 def load_runs(dirs: Iterable) -> list[Run]:

@@ -83,10 +83,19 @@ class Strategy:
 
     # ---- hooks -----------------------------------------------------------------------------
 
+    def stage_schedule(self, stage: int) -> tuple[int, list[int]]:
+        """(epochs, lr milestones) of a plain training stage: the first stage may train longer."""
+        cfg = self.train_cfg
+        if stage == 0 and cfg.first_stage_epochs > 0:
+            milestones = cfg.first_stage_milestones
+            return cfg.first_stage_epochs, list(cfg.milestones if milestones is None else milestones)
+        return cfg.epochs, list(cfg.milestones)
+
     def phases(self, stage: int) -> list[Phase]:
         cfg = self.train_cfg
-        return [Phase(name="train", epochs=cfg.epochs, lr=cfg.lr, weight_decay=cfg.weight_decay,
-                      milestones=list(cfg.milestones), lr_gamma=cfg.lr_gamma)]
+        epochs, milestones = self.stage_schedule(stage)
+        return [Phase(name="train", epochs=epochs, lr=cfg.lr, weight_decay=cfg.weight_decay,
+                      milestones=milestones, lr_gamma=cfg.lr_gamma)]
 
     def extra_modules(self) -> dict[str, nn.Module]:
         """Modules the strategy owns besides the model (CCL's heads); saved in checkpoints."""

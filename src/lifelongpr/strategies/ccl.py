@@ -68,7 +68,8 @@ class CCL(Strategy):
 
     def phases(self, stage: int) -> list[Phase]:
         cfg, p = self.train_cfg, self.params
-        return [Phase("train", cfg.epochs, p.lr, p.weight_decay, list(cfg.milestones), cfg.lr_gamma,
+        epochs, milestones = self.stage_schedule(stage)
+        return [Phase("train", epochs, p.lr, p.weight_decay, milestones, cfg.lr_gamma,
                       optimizer="sgd", momentum=p.sgd_momentum)]
 
     def uses_batch_expansion(self) -> bool:

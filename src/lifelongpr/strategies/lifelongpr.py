@@ -66,7 +66,7 @@ class LifelongPR(Strategy):
     def phases(self, stage: int) -> list[Phase]:
         cfg, p = self.train_cfg, self.params
         if stage == 0:
-            return [Phase("train", cfg.epochs, cfg.lr, cfg.weight_decay, list(cfg.milestones), cfg.lr_gamma)]
+            return super().phases(stage)
         prompt_epochs = cfg.epochs if p.prompt_epochs is None else p.prompt_epochs
         backbone_epochs = cfg.epochs if p.backbone_epochs is None else p.backbone_epochs
         backbone = Phase("backbone", backbone_epochs, p.backbone_lr, cfg.weight_decay,

@@ -16,6 +16,9 @@ from ...errors import ConfigError
 SCALES: dict[str, dict[str, int]] = {
     "tiny": dict(train_runs=2, train_submaps=8, test_runs=2, test_submaps=8,
                  single_runs=1, single_submaps=40),
+    # `lifelongpr demo`: the four synth-seq1 domains trained three times over in under 10 minutes
+    "demo": dict(train_runs=3, train_submaps=40, test_runs=2, test_submaps=40,
+                 single_runs=1, single_submaps=60),
     "small": dict(train_runs=4, train_submaps=50, test_runs=3, test_submaps=50,
                   single_runs=2, single_submaps=80),
     "full": dict(train_runs=8, train_submaps=500, test_runs=6, test_submaps=200,

@@ -1,0 +1,55 @@
+"""``lifelongpr demo``: the main job, end to end with no arguments.
+
+Generates ``synth-seq1`` at the demo scale, runs FT, InCloud and LifelongPR on MinkLoc3D, prints
+the comparison table and writes the recall-matrix heatmaps. Settings: configs/experiments/demo.yaml.
+Every step is resumable: run it again to continue an interrupted demo.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("--out", default="lifelongpr-demo", help="output folder (default ./lifelongpr-demo)")
+    parser.add_argument("--config", default=None, help="demo settings YAML (default: the shipped demo.yaml)")
+    parser.add_argument("--methods", default=None, help="comma-separated methods (default from the config)")
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--quiet", action="store_true")
+
+
+def run(args) -> int:
+    from ..config import read_yaml, resolve_config_file
+    from ..data.synth import generate_protocol
+    from ..evaluation.report import write_report
+    from ._common import assemble_config
+
+    settings = read_yaml(args.config or resolve_config_file("demo", "experiments"))
+    out = Path(args.out)
+    started = time.perf_counter()
+    data_dir = out / "data"
+    print(f"[demo] generating {settings['protocol']} ({settings['scale']} scale) in {data_dir}")
+    summary = generate_protocol(settings["protocol"], data_dir, scale=settings["scale"],
+                                seed=int(settings.get("seed", 0)), progress=not args.quiet)
+    protocol_path = summary["path"]
+    methods = args.methods.split(",") if args.methods else list(settings["methods"])
+    run_dirs = []
+    from ..engine.runner import LifelongRun
+
+    for method in methods:
+        ns = argparse.Namespace(protocol=str(protocol_path), data_root=None, backbone=settings["backbone"],
+                                out=str(out / "runs" / method), config=None,
+                                overrides=list(settings.get("overrides", []))
+                                + list((settings.get("method_overrides") or {}).get(method, [])),
+                                seed=int(settings.get("seed", 0)), device=args.device, precision=None)
+        cfg = assemble_config(ns, method)
+        print(f"[demo] {method}: training on {' -> '.join(LifelongRun(cfg, ns.out, progress=False).protocol.names)}")
+        LifelongRun(cfg, ns.out, progress=not args.quiet).run()
+        run_dirs.append(ns.out)
+    table = write_report(run_dirs, out / "report")
+    print(table)
+    print(f"[demo] report, heatmaps and plots in {out / 'report'}; runs in {out / 'runs'} "
+          f"({time.perf_counter() - started:.0f} s)")
+    return 0
