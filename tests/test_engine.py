@@ -168,3 +168,64 @@ def test_interrupted_checkpoint_write_keeps_previous(tmp_path, monkeypatch):
     path.write_bytes(b"garbage")
     with pytest.raises(CheckpointError, match="ckpt.pt"):
         load_checkpoint(path)
+
+
+@pytest.fixture(scope="module")
+def trained(protocol, tmp_path_factory):
+    """`lifelongpr train` on the tiny oxford-like environment."""
+    out = tmp_path_factory.mktemp("train")
+    args = ["train", "--protocol", str(protocol), "--env", "oxford", "--backbone", "minkloc3d",
+            "--out", str(out), "--quiet"]
+    for item in FAST:
+        args += ["--set", item]
+    assert main(args) == 0
+    return out
+
+
+def test_train_eval_and_query(protocol, trained, tmp_path, capsys):
+    results = json.loads((trained / "results.json").read_text())
+    assert results["environments"] == ["oxford"] and len(results["recall_matrix"]) == 1
+    capsys.readouterr()
+    assert main(["eval", "--ckpt", str(trained / "model.pt"), "--protocol", str(protocol),
+                 "--env", "oxford", "--quiet"]) == 0
+    report = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert report["oxford"]["recall@1"] == pytest.approx(results["recall_matrix"][0][0])
+    assert len(report["oxford"]["recall@N"]) == 25
+
+    from lifelongpr.data.benchmark import load_evaluation_sets
+
+    root = protocol.parent / "oxford-like"
+    database = root / "evaluation_database.pickle"
+    sets = load_evaluation_sets(database, root / "evaluation_query.pickle", root=root)
+    cloud = sets.queries[1].paths[0]
+    index = tmp_path / "map.npz"
+    assert main(["query", "--ckpt", str(trained / "model.pt"), "--map", str(database), "--root", str(root),
+                 "--run", "0", "--save-index", str(index), "--cloud", str(cloud), "-k", "3"]) == 0
+    answer = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert len(answer["places"]) == 3 and answer["places"][0]["rank"] == 1
+    assert answer["places"][0]["distance"] <= answer["places"][1]["distance"]
+    # the saved index answers the same
+    assert main(["query", "--ckpt", str(trained / "model.pt"), "--map", str(index), "--cloud", str(cloud),
+                 "-k", "3"]) == 0
+    again = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert [p["path"] for p in again["places"]] == [p["path"] for p in answer["places"]]
+
+
+def test_checkpoint_of_wrong_kind_is_refused(trained, capsys):
+    assert main(["eval", "--ckpt", str(trained / "checkpoint.pt"), "--protocol", "seq1"]) != 0
+    assert "not a model checkpoint" in capsys.readouterr().err
+
+
+def test_demo_end_to_end_on_tiny_settings(tmp_path, capsys):
+    settings = tmp_path / "demo.yaml"
+    settings.write_text(
+        "protocol: synth-seq1\nscale: tiny\nseed: 0\nbackbone: minkloc3d\nmethods: [ft, lifelongpr]\n"
+        "overrides: [train.epochs=1, train.batch_size=8, train.batch_size_limit=8, "
+        "train.batches_per_epoch=1, memory.k_total=8]\n"
+        "method_overrides:\n  lifelongpr: [method.prompt_epochs=1, method.backbone_epochs=1]\n")
+    assert main(["demo", "--out", str(tmp_path / "demo"), "--config", str(settings), "--quiet"]) == 0
+    out = capsys.readouterr().out
+    assert "mIR@1" in out and "lifelongpr" in out
+    report = tmp_path / "demo" / "report"
+    assert (report / "comparison.md").is_file()
+    assert list(report.glob("heatmaps_*.png")) and list(report.glob("recall_over_stages_*.png"))

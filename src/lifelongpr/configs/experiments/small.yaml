@@ -3,15 +3,17 @@
 # method files' defaults; this file scales them down, and scales the replay memory with the data
 # (the paper keeps 256 pairs of Oxford's 21,711 submaps; here 32 pairs of 200 per environment).
 train:
-  epochs: 4
-  milestones: [3]
+  epochs: 6
+  milestones: [4]
+  first_stage_epochs: 10
+  first_stage_milestones: [7]
   batch_size: 16
-  batch_size_limit: 64
+  batch_size_limit: 32
 memory:
   k_total: 32
 per_method:
   lifelongpr:
     method:
       prompt_epochs: 2
-      backbone_epochs: 4
-      milestones: [3]
+      backbone_epochs: 6
+      milestones: [4]
