@@ -622,6 +622,24 @@ def load_evaluation_sets(database_pickle: PathLike, query_pickle: Optional[PathL
                           true_neighbours=true_neighbours)
 
 
+def load_database_runs(database_pickle: PathLike, root: Optional[PathLike] = None,
+                       check_files: bool = True) -> list[EvaluationRun]:
+    """The runs of an evaluation database pickle of either layout, for building a map.
+
+    A multi-session database (a list over runs) gives every run; a single-session one gives its
+    one run. Timestamps are kept when present and not required.
+    """
+    source = str(database_pickle)
+    data = safe_load_pickle(database_pickle)
+    resolver = PathResolver(_default_root(database_pickle, root), source, check_files)
+    runs = data if isinstance(data, list) else [data]
+    parsed = [_parse_run(run, source, f"run {i}", resolver, None, len(runs), None)[0]
+              for i, run in enumerate(runs)]
+    if not any(len(run) for run in parsed):
+        raise DataError(f"{source}: the database holds no submaps")
+    return parsed
+
+
 def _run_entries(run: EvaluationRun, root: Optional[PathLike], where: str) -> dict[int, dict[Any, Any]]:
     positions = np.asarray(run.positions, dtype=np.float64)
     if positions.shape != (len(run.paths), 2):

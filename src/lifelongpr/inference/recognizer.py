@@ -51,10 +51,14 @@ class PlaceRecognizer:
     def build_map_from_pickle(self, database_pickle: str | Path, root: str | Path | None = None,
                               run: int | None = None) -> PlaceIndex:
         """A map from an evaluation database pickle: every run, or only ``run``."""
-        from ..data.benchmark import load_evaluation_sets
+        from ..data.benchmark import load_database_runs
+        from ..errors import DataError
 
-        sets = load_evaluation_sets(database_pickle, None, root=root)
-        runs = sets.database if run is None else [sets.database[run]]
+        runs = load_database_runs(database_pickle, root=root)
+        if run is not None:
+            if not 0 <= run < len(runs):
+                raise DataError(f"{database_pickle}: no run {run} (the database has {len(runs)} runs)")
+            runs = [runs[run]]
         paths = [p for r in runs for p in r.paths]
         positions = np.concatenate([r.positions for r in runs], axis=0)
         return self.build_map(paths, positions)
