@@ -30,6 +30,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from lifelongpr.data.benchmark import TrainingTuple
 from lifelongpr.errors import CheckpointError, LifelongPRError
 from lifelongpr.memory.allocation import allocate, allocate_capped
 from lifelongpr.memory.selection import SelectionPolicy
@@ -43,18 +44,12 @@ _STATE_VERSION = 1
 
 
 @dataclass
-class ReplayRecord:
+class ReplayRecord(TrainingTuple):
     """One stored cloud, re-indexed for replay: ``positives`` / ``non_negatives`` are indices into
     the list returned by :meth:`ReplayMemory.replay_tuples` (same environment, stored clouds only).
     ``id`` is the cloud's id in its environment's original tuple list."""
 
-    id: int
-    timestamp: int
-    path: str
-    positives: np.ndarray
-    non_negatives: np.ndarray
-    position: np.ndarray
-    environment: str
+    environment: str = ""
 
 
 @dataclass
