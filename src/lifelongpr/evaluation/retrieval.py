@@ -175,26 +175,25 @@ def multisession_recall(database_embeddings, query_embeddings, true_neighbours) 
     }
 
 
-def _vector(name: str, value, n: int | None = None) -> np.ndarray:
+def _checked(name: str, value, ndim: int, n: int | None = None) -> np.ndarray:
+    """A finite float64 array of ``ndim`` dimensions with ``n`` rows (when given)."""
     arr = np.asarray(value, dtype=np.float64)
-    if arr.ndim != 1:
-        raise DataError(f"singlesession_recall: {name} must be a 1-d array, got shape {arr.shape}")
+    if arr.ndim != ndim:
+        raise DataError(f"singlesession_recall: {name} must be a {ndim}-d array, got shape {arr.shape}")
     if n is not None and len(arr) != n:
-        raise DataError(f"singlesession_recall: {name} has {len(arr)} entries, embeddings have {n}")
+        unit = "entries" if ndim == 1 else "rows"
+        raise DataError(f"singlesession_recall: {name} has {len(arr)} {unit}, embeddings have {n}")
     if not np.all(np.isfinite(arr)):
         raise DataError(f"singlesession_recall: {name} contains NaN or infinite values")
     return arr
+
+
+def _vector(name: str, value, n: int | None = None) -> np.ndarray:
+    return _checked(name, value, 1, n)
 
 
 def _matrix(name: str, value, n: int | None = None) -> np.ndarray:
-    arr = np.asarray(value, dtype=np.float64)
-    if arr.ndim != 2:
-        raise DataError(f"singlesession_recall: {name} must be a 2-d array, got shape {arr.shape}")
-    if n is not None and len(arr) != n:
-        raise DataError(f"singlesession_recall: {name} has {len(arr)} rows, embeddings have {n}")
-    if not np.all(np.isfinite(arr)):
-        raise DataError(f"singlesession_recall: {name} contains NaN or infinite values")
-    return arr
+    return _checked(name, value, 2, n)
 
 
 def f1_max(top1_distance, true_positive, false_positive, revisit) -> float:
