@@ -12,6 +12,7 @@ from lifelongpr.data import synth
 from lifelongpr.data.benchmark import load_evaluation_sets, load_training_tuples
 from lifelongpr.data.prepare import read_run_csv
 from lifelongpr.data.synth import recipes
+from lifelongpr.data.synth.generate import evaluation_entries, plan_domain
 from lifelongpr.data.synth.raycast import EmbreeCaster, NumpyCaster, embree_available
 from lifelongpr.data.synth.sensors import Rosette, SpinningLidar
 from lifelongpr.errors import ConfigError
@@ -86,13 +87,16 @@ def test_revisits_in_every_test_run(data):
         spec = synth.DOMAINS[d]
         folder = out / d
         if spec.mode == "multi-session":
-            sets = load_evaluation_sets(folder / "evaluation_database.pickle",
-                                        folder / "evaluation_query.pickle", root=folder)
-            assert len(sets.database) >= 2
-            for j, per_query in enumerate(sets.true_neighbours):
-                for i in range(len(sets.database)):
-                    if i != j:
-                        assert any(len(q[i]) for q in per_query), (d, j, i)
+            entries = evaluation_entries(spec, synth.SCALES["tiny"])
+            assert len(entries) == max(1, len(spec.test_areas))
+            for entry in entries:
+                sets = load_evaluation_sets(out / entry["database"], out / entry["query"],
+                                            root=folder)
+                assert len(sets.database) >= 2
+                for j, per_query in enumerate(sets.true_neighbours):
+                    for i in range(len(sets.database)):
+                        if i != j:
+                            assert any(len(q[i]) for q in per_query), (d, entry["name"], j, i)
         else:
             pickles = sorted(folder.glob("evaluation_*.pickle"))
             assert pickles
@@ -201,3 +205,53 @@ def test_bev_descriptor():
     d = synth.bev_descriptor(cloud)
     assert d.ndim == 1 and math.isclose(float(np.linalg.norm(d)), 1.0, rel_tol=1e-9)
     assert np.allclose(d, synth.bev_descriptor(cloud[rng.permutation(4096)]))
+
+
+def test_storage_frames():
+    east_north_up = np.array([[3.0, 2.0, 1.0], [-1.0, 4.0, -2.0]])
+    assert np.allclose(recipes.to_frame(east_north_up, "enu"), east_north_up)
+    assert np.allclose(recipes.to_frame(east_north_up, "ned"), [[2.0, 3.0, -1.0], [4.0, -1.0, 2.0]])
+    # driving north (heading 90 deg from east): a point 5 m north is 5 m ahead, one to the west left
+    ahead_left = recipes.to_frame(np.array([[0.0, 5.0, 1.0], [-1.0, 0.0, 0.0]]), "sensor",
+                                  heading=math.pi / 2)
+    assert np.allclose(ahead_left, [[5.0, 0.0, 1.0], [0.0, 1.0, 0.0]])
+    with pytest.raises(ConfigError, match="frame 'xyz' is unknown; valid: enu, ned, sensor"):
+        recipes.to_frame(east_north_up, "xyz")
+    assert {synth.DOMAINS[d].frame for d in ALL} == {"enu", "ned", "sensor"}
+
+
+def test_submaps_are_rendered_in_their_domain_frame():
+    # the same submap rendered in the map frame and in the domain's frame differ by exactly the
+    # frame change (every normalisation is invariant to these axis maps)
+    import dataclasses
+
+    from lifelongpr.data.synth.generate import render_submap
+    from lifelongpr.data.synth.raycast import make_caster
+
+    for name in ("oxford-like", "dcc-like"):
+        spec = synth.DOMAINS[name]
+        plan = plan_domain(name, "tiny", seed=1)
+        run = plan.runs[0]
+        caster = make_caster(run.world.session(run.index), "auto")
+        headings = run.path.heading(run.s) + run.yaw_bias
+        k = int(np.argmax(np.abs(np.sin(headings))))     # a submap driven north or south
+        stored, _ = render_submap(spec, run, k, caster, seed=1)
+        mapped, _ = render_submap(dataclasses.replace(spec, frame="enu"), run, k, caster, seed=1)
+        heading = float(headings[k])
+        expected = recipes.to_frame(mapped, spec.frame, heading)
+        scale = np.abs(mapped[:, :3]).max()
+        assert np.allclose(stored, expected, atol=1e-9 * scale), name
+        assert not np.allclose(stored[:, :3], mapped[:, :3], atol=0.05 * scale), name
+
+
+def test_inhouse_like_has_three_test_areas_of_their_own_style():
+    plan = plan_domain("inhouse-like", "tiny", seed=0)
+    areas = synth.DOMAINS["inhouse-like"].test_areas
+    assert [name for name, _ in areas] == ["university", "residential", "business"]
+    assert {name: w.style for name, w in plan.test_worlds.items()} == dict(areas)
+    test = [r for r in plan.runs if r.split == "test"]
+    assert [r.area for r in test] == [name for name, _ in areas
+                                      for _ in range(synth.SCALES["tiny"]["test_runs"])]
+    assert len({r.name for r in plan.runs}) == len(plan.runs)
+    names = [e["name"] for e in evaluation_entries(synth.DOMAINS["inhouse-like"], plan.sizes)]
+    assert names == ["inhouse_university", "inhouse_residential", "inhouse_business"]

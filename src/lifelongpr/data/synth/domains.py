@@ -17,8 +17,8 @@ SCALES: dict[str, dict[str, int]] = {
     "tiny": dict(train_runs=2, train_submaps=8, test_runs=2, test_submaps=8,
                  single_runs=1, single_submaps=40),
     # `lifelongpr demo`: the four synth-seq1 domains trained three times over in under 10 minutes
-    "demo": dict(train_runs=3, train_submaps=40, test_runs=2, test_submaps=40,
-                 single_runs=1, single_submaps=60),
+    "demo": dict(train_runs=3, train_submaps=40, test_runs=3, test_submaps=50,
+                 single_runs=1, single_submaps=90),
     "small": dict(train_runs=4, train_submaps=50, test_runs=3, test_submaps=50,
                   single_runs=2, single_submaps=80),
     "full": dict(train_runs=8, train_submaps=500, test_runs=6, test_submaps=200,
@@ -55,6 +55,10 @@ class DomainSpec:
     thresholds: dict = field(default_factory=dict)
     gps_noise: float = 0.5   # metres (per submap); a per-run bias of the same size is added too
     origin: tuple = (0.0, 0.0)   # northing, easting offset of the world origin
+    frame: str = "enu"       # recipes.FRAMES: the axes the dataset stores its submaps in
+    #: separate test areas as (name, world style), each with its own database and queries;
+    #: empty: one test region of ``style``
+    test_areas: tuple = ()
 
 
 _T_OXFORD = dict(positive=10, negative=50, true_neighbour=25)
@@ -67,22 +71,28 @@ DOMAINS: dict[str, DomainSpec] = {
         "oxford-like", "oxford", "Oxford RobotCar (SICK LMS-151 pushbroom, 20 m accumulated)",
         "urban", (Capture("vehicle", "lms151", window=20.0, rays=40000),), ".bin", 3, "pnv",
         crop=25.0, ground_threshold=0.4, start_voxel=0.1, spacing_train=5.0, spacing_test=10.0,
-        mode="multi-session", thresholds=_T_OXFORD, gps_noise=0.7, origin=(5735000.0, 620000.0)),
+        mode="multi-session", thresholds=_T_OXFORD, gps_noise=0.7, origin=(5735000.0, 620000.0),
+        frame="ned"),
     "dcc-like": DomainSpec(
         "dcc-like", "dcc", "MulRan DCC (Ouster OS1-64, single scan, 25 m crop)",
         "highrise", (Capture("vehicle", "os1_64", rays=65536),), ".npy", 4, "mulran",
         crop=25.0, ground_threshold=0.2, start_voxel=0.3, spacing_train=5.0, spacing_test=5.0,
-        mode="single-session", thresholds=_T_MULRAN, gps_noise=0.3, origin=(4026000.0, 355000.0)),
+        mode="single-session", thresholds=_T_MULRAN, gps_noise=0.3, origin=(4026000.0, 355000.0),
+        frame="sensor"),
     "riverside-like": DomainSpec(
         "riverside-like", "riverside", "MulRan Riverside (Ouster OS1-64, single scan, 25 m crop)",
         "riverside", (Capture("vehicle", "os1_64", rays=65536),), ".npy", 4, "mulran",
         crop=25.0, ground_threshold=0.2, start_voxel=0.3, spacing_train=5.0, spacing_test=5.0,
-        mode="single-session", thresholds=_T_MULRAN, gps_noise=0.3, origin=(4152000.0, 318000.0)),
+        mode="single-session", thresholds=_T_MULRAN, gps_noise=0.3, origin=(4152000.0, 318000.0),
+        frame="sensor"),
     "inhouse-like": DomainSpec(
         "inhouse-like", "inhouse", "In-house (Velodyne HDL-64E, 25 m submaps)",
         "suburban", (Capture("vehicle", "hdl64", rays=32768),), ".bin", 3, "box",
         crop=25.0, ground_threshold=0.25, start_voxel=0.15, spacing_train=5.0, spacing_test=10.0,
-        mode="multi-session", thresholds=_T_OXFORD, gps_noise=0.5, origin=(140000.0, 370000.0)),
+        mode="multi-session", thresholds=_T_OXFORD, gps_noise=0.5, origin=(140000.0, 370000.0),
+        # In-house is tested on three areas of one city, scored separately and averaged
+        test_areas=(("university", "campus"), ("residential", "suburban"),
+                    ("business", "urban"))),
     "hankou-like": DomainSpec(
         "hankou-like", "hankou", "Wuhan Hankou (Livox Avia rosette on vehicle and helmet, 30 m)",
         "highrise", (Capture("vehicle", "livox_avia", window=25.0, rays=60000),

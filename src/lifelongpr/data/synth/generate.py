@@ -7,10 +7,11 @@ Layout of a domain folder ``<out>/<domain>/`` (paths inside the pickles are rela
     runs/<env>_<NN>/pointcloud_locations.csv      timestamp,northing,easting
     training_queries.pickle             PointNetVLAD dict flavour (training runs)
     evaluation_database.pickle, evaluation_query.pickle          multi-session domains
+    evaluation_<area>_database.pickle, ..._query.pickle     one pair per test area (In-house-like)
     evaluation_<env>_<NN>.pickle        one per test run         single-session domains
 
 Runs ``01..R`` are training runs (one world), the following ones test runs (a second world of the
-same style: a separate region). Every submap is a pure function of (seed, domain, run, index), so
+same style: a separate region; or one world per test area, each of its own style). Every submap is a pure function of (seed, domain, run, index), so
 generation is deterministic, and resumable: submaps already on disk are skipped, the CSVs and
 pickles are rewritten at the end.
 """
@@ -34,7 +35,7 @@ from .raycast import make_caster, trace
 from .sensors import PLATFORMS, SENSORS, Path as RoutePath, rotate
 from .world import GROUND, REFLECTANCE, World, _offset_corners, build_world
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2   # 2: storage frames per domain, In-house-like test areas
 POINTS = 4096
 EPOCH = 1_400_000_000.0  # seconds: the first session's start
 
@@ -58,6 +59,7 @@ class RunPlan:
     yaw_bias: float
     phase: float
     porosity: float
+    area: str = ""          # test area (domains with several), "" otherwise
 
     @property
     def timestamps(self) -> np.ndarray:
@@ -74,8 +76,9 @@ class DomainPlan:
     seed: int
     sizes: dict
     train_world: World
-    test_world: World
+    test_world: World       # the (first) test area's world
     runs: list
+    test_worlds: dict = None    # area name -> world ({"": test_world} without areas)
 
 
 def plan_domain(name: str, scale="tiny", seed: int = 0) -> DomainPlan:
@@ -99,14 +102,21 @@ def plan_domain(name: str, scale="tiny", seed: int = 0) -> DomainPlan:
         test_len = n_test * spec.spacing_test + window + 2 * spec.spacing_test
     train_world = build_world(spec.style, int(np.random.SeedSequence([seed, dcode, 1]).generate_state(1)[0]),
                               max(300.0, train_len))
-    test_world = build_world(spec.style, int(np.random.SeedSequence([seed, dcode, 2]).generate_state(1)[0]),
-                             max(120.0 if single else 300.0, test_len))
+    areas = spec.test_areas or (("", spec.style),)
+    test_worlds = {}
+    for a, (area, style) in enumerate(areas):
+        key = [seed, dcode, 2] + ([a] if spec.test_areas else [])
+        test_worlds[area] = build_world(
+            style, int(np.random.SeedSequence(key).generate_state(1)[0]),
+            max(120.0 if single else 300.0, test_len))
     runs = []
     n_train_runs = sizes["train_runs"]
     n_test_runs = sizes["single_runs"] if single else sizes["test_runs"]
-    for r in range(n_train_runs + n_test_runs):
-        split = "train" if r < n_train_runs else "test"
-        world = train_world if split == "train" else test_world
+    # runs 1..R train; then each test area's runs in turn
+    schedule = [("train", "")] * n_train_runs + [("test", area) for area, _ in areas
+                                                for _ in range(n_test_runs)]
+    for r, (split, area) in enumerate(schedule):
+        world = train_world if split == "train" else test_worlds[area]
         rng = np.random.default_rng([seed, dcode, r, 99])
         cap = spec.captures[r % len(spec.captures)]
         plat = PLATFORMS[cap.platform]
@@ -140,9 +150,10 @@ def plan_domain(name: str, scale="tiny", seed: int = 0) -> DomainPlan:
             name=f"{spec.environment}_{r + 1:02d}", split=split, index=r, capture=cap, world=world,
             path=path, s=s, times=times, t0=t0, positions=positions,
             yaw_bias=math.radians(rng.normal(0, 2.0)), phase=rng.uniform(0, 2 * math.pi),
-            porosity=rng.uniform(0.7, 1.3)))
+            porosity=rng.uniform(0.7, 1.3), area=area))
     return DomainPlan(spec=spec, seed=seed, sizes=sizes, train_world=train_world,
-                      test_world=test_world, runs=runs)
+                      test_world=next(iter(test_worlds.values())), runs=runs,
+                      test_worlds=test_worlds)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -214,6 +225,9 @@ def render_submap(spec: DomainSpec, run: RunPlan, k: int, caster, seed: int):
         refl = np.clip(refl + rng.normal(0, 0.03, len(refl)), 0, 1)
         pts = np.column_stack([pts, refl])
     cloud, _ = recipes.voxel_downsample_exact(pts, POINTS, rng, start_voxel=spec.start_voxel)
+    heading = float(run.path.heading(np.array([run.s[k]]))[0]) + run.yaw_bias
+    cloud[:, :3] -= centre
+    cloud = recipes.to_frame(cloud, spec.frame, heading)
     cloud = recipes.normalise(cloud, spec.normalisation)
     return cloud, stats
 
@@ -289,10 +303,12 @@ def _write_pickles(plan: DomainPlan, root: Path) -> dict:
     runs = [EvaluationRun(paths=[str(p) for p in r.submap_paths(root, ext)],
                           positions=r.positions.copy(), timestamps=r.timestamps / 1e6) for r in test]
     if spec.mode == "multi-session":
-        sets = build_evaluation_sets(runs, runs, th["true_neighbour"])
-        write_evaluation_sets(sets, root / "evaluation_database.pickle",
-                              root / "evaluation_query.pickle", root=root)
-        written["evaluation_database.pickle"] = sum(len(r) for r in runs)
+        for area, _ in spec.test_areas or (("", None),):
+            mine = [ev for r, ev in zip(test, runs) if r.area == area]
+            database, query = _multi_session_names(area)
+            sets = build_evaluation_sets(mine, mine, th["true_neighbour"])
+            write_evaluation_sets(sets, root / database, root / query, root=root)
+            written[database] = sum(len(r) for r in mine)
     else:
         for r, ev in zip(test, runs):
             name = f"evaluation_{r.name}.pickle"
@@ -301,12 +317,22 @@ def _write_pickles(plan: DomainPlan, root: Path) -> dict:
     return written
 
 
+def _multi_session_names(area: str) -> tuple[str, str]:
+    """Database and query pickle names of a multi-session test area ("" for the only one)."""
+    infix = f"_{area}" if area else ""
+    return f"evaluation{infix}_database.pickle", f"evaluation{infix}_query.pickle"
+
+
 def evaluation_entries(spec: DomainSpec, sizes: dict) -> list[dict]:
     """The protocol YAML's ``evaluation`` list of a domain (paths relative to the data root)."""
     if spec.mode == "multi-session":
-        return [{"name": spec.environment, "mode": "multi-session",
-                 "database": f"{spec.name}/evaluation_database.pickle",
-                 "query": f"{spec.name}/evaluation_query.pickle"}]
+        entries = []
+        for area, _ in spec.test_areas or (("", None),):
+            database, query = _multi_session_names(area)
+            entries.append({"name": f"{spec.environment}_{area}" if area else spec.environment,
+                            "mode": "multi-session", "database": f"{spec.name}/{database}",
+                            "query": f"{spec.name}/{query}"})
+        return entries
     first = sizes["train_runs"] + 1
     return [{"name": f"{spec.environment}_{first + k:02d}", "mode": "single-session",
              "database": f"{spec.name}/evaluation_{spec.environment}_{first + k:02d}.pickle"}
@@ -409,7 +435,7 @@ def generate_protocol(name: str, out, scale="small", seed: int = 0, *, caster: s
         spec = get_domain(d)
         runs_train = sizes["train_runs"] * sizes["train_submaps"]
         runs_test = (sizes["single_runs"] * sizes["single_submaps"] if spec.mode == "single-session"
-                     else sizes["test_runs"] * sizes["test_submaps"])
+                     else sizes["test_runs"] * sizes["test_submaps"] * max(1, len(spec.test_areas)))
         plans_total += runs_train + runs_test
     bar = _progress(plans_total, name, progress)
     summaries = []

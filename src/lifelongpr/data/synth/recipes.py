@@ -12,6 +12,8 @@ import numpy as np
 from ...errors import ConfigError
 
 NORMALISATIONS = ("pnv", "unit_ball", "box", "mulran")
+#: axes a dataset stores its submaps in (the generator's world is east-north-up)
+FRAMES = ("enu", "ned", "sensor")
 
 
 def crop(points: np.ndarray, centre: np.ndarray, radius: float, *extra: np.ndarray):
@@ -133,6 +135,30 @@ def voxel_downsample_exact(points: np.ndarray, n: int, rng: np.random.Generator,
         pad = points[rng.integers(0, len(points), n - len(out))]
         out = np.concatenate([out, pad])
     return out[rng.permutation(n)], voxel
+
+
+def to_frame(points: np.ndarray, frame: str, heading: float = 0.0) -> np.ndarray:
+    """Express world-frame (east, north, up) xyz in a dataset's storage frame.
+
+    - ``enu``: unchanged (gravity-aligned, north-aligned map frame);
+    - ``ned``: north, east, down -- the frame of a RobotCar-style INS, in which map-frame submaps
+      are accumulated: the z axis points to the ground;
+    - ``sensor``: forward, left, up of the vehicle at ``heading`` (radians from east): single
+      scans kept in the scanner's own frame, as MulRan stores them, so the heading varies.
+
+    Real datasets differ in exactly this way, and a network learns the frame it is trained in:
+    it is one of the domain shifts that make fine-tuning forget. Extra columns are kept.
+    """
+    if frame not in FRAMES:
+        raise ConfigError(f"frame {frame!r} is unknown; valid: {', '.join(FRAMES)}")
+    out = np.array(points, dtype=np.float64, copy=True)
+    x, y, z = points[:, 0], points[:, 1], points[:, 2]
+    if frame == "ned":
+        out[:, 0], out[:, 1], out[:, 2] = y, x, -z
+    elif frame == "sensor":
+        c, s = math.cos(heading), math.sin(heading)
+        out[:, 0], out[:, 1] = c * x + s * y, -s * x + c * y
+    return out
 
 
 def normalise(points: np.ndarray, convention: str, centre: np.ndarray | None = None) -> np.ndarray:

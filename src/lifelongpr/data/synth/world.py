@@ -44,7 +44,7 @@ STYLES: dict[str, dict] = {
                      depth=(14, 30), height=(25, 110), setback=(0, 5), gap=(2, 10), wing=0.35,
                      step=0.7, open_block=0.06, tree_spacing=(10, 25), tree_prob=0.45,
                      pole_spacing=25, hedge=0.15, wall=0.1, car_density=0.35, landmark=0.15,
-                     river=False),
+                     river=False, works=0.35),
     "suburban": dict(block=(70, 120), half_width=(3.5, 6.0), sidewalk=(2.0, 3.0), frontage=(7, 13),
                      depth=(7, 12), height=(4, 9), setback=(3, 8), gap=(3, 9), wing=0.5, step=0.2,
                      open_block=0.1, tree_spacing=(8, 18), tree_prob=0.75, pole_spacing=35,
@@ -57,7 +57,7 @@ STYLES: dict[str, dict] = {
                       depth=(10, 25), height=(6, 30), setback=(0, 6), gap=(2, 14), wing=0.35,
                       step=0.35, open_block=0.35, tree_spacing=(8, 20), tree_prob=0.6,
                       pole_spacing=28, hedge=0.2, wall=0.2, car_density=0.3, landmark=0.1,
-                      river=True),
+                      river=True, works=0.3),
 }
 
 
@@ -120,6 +120,8 @@ class World:
     sidewalks: np.ndarray        # (M,) sidewalk width of that segment
     car_slots: np.ndarray        # (K, 3) x, y, yaw of parking places along curbs
     trees: np.ndarray            # (T, 6) canopy ellipsoids (trunks are static cylinders)
+    site_slots: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    #: (S, 3) x, y, yaw of places along the building lines where works can stand in a session
     extent: tuple = (0.0, 0.0, 0.0, 0.0)
     _sessions: dict = field(default_factory=dict, repr=False)
 
@@ -148,12 +150,32 @@ class World:
         rz = trees[:, 4] * s
         canopies = np.column_stack([trees[:, 0], trees[:, 1], bottom + rz, trees[:, 3] * s, rz,
                                     trees[:, 5]])
-        dynamic = Primitives(boxes=cars.reshape(-1, 8), ellipsoids=canopies.reshape(-1, 6))
+        works = _works(rng, self.site_slots, style.get("works", 0.0))
+        dynamic = Primitives(boxes=np.concatenate([cars.reshape(-1, 8), works]),
+                             ellipsoids=canopies.reshape(-1, 6))
         prims = self.static + dynamic
         if len(self._sessions) > 8:
             self._sessions.pop(next(iter(self._sessions)))
         self._sessions[session] = prims
         return prims
+
+
+def _works(rng: np.random.Generator, slots: np.ndarray, density: float) -> np.ndarray:
+    """Street works of one session: hoardings and facade scaffolds that come and go.
+
+    Some cities are always under construction: what stands in front of the facades changes from
+    one session to the next, so a model trained there must learn to look past it.
+    """
+    if density <= 0 or len(slots) == 0:
+        return np.zeros((0, 8))
+    chosen = slots[rng.random(len(slots)) < density]
+    n = len(chosen)
+    scaffold = rng.random(n) < 0.5
+    length = rng.uniform(6.0, 22.0, n)
+    height = np.where(scaffold, rng.uniform(6.0, 16.0, n), rng.uniform(2.0, 2.6, n))
+    depth = np.where(scaffold, rng.uniform(0.5, 0.9, n), 0.06)
+    return np.column_stack([chosen[:, 0], chosen[:, 1], np.zeros(n), height, length / 2, depth,
+                            chosen[:, 2], np.full(n, WALL)])
 
 
 # ----------------------------------------------------------------------------------------------
@@ -306,6 +328,7 @@ def build_world(style: str, seed: int, min_route_length: float,
 
     b = _Builder()
     slots: list = []
+    sites: list = []
     trees: list = []
     river_rows = {0} if p["river"] else set()
     for i in range(grid):
@@ -317,7 +340,7 @@ def build_world(style: str, seed: int, min_route_length: float,
                 # water beyond the bank street, a railing and a promenade of trees
                 _fill_riverbank(b, rng, quad, edges, trees, block)
                 continue
-            _fill_block(b, rng, p, quad, edges, slots, trees)
+            _fill_block(b, rng, p, quad, edges, slots, trees, sites)
     static = b.build()
     tree_arr = np.asarray(trees, dtype=np.float64).reshape(-1, 6)
     lo = nodes.reshape(-1, 2).min(0)
@@ -325,6 +348,7 @@ def build_world(style: str, seed: int, min_route_length: float,
     return World(style=style, seed=int(seed), static=static, route=route,
                  half_widths=hws[:, 0], sidewalks=hws[:, 1],
                  car_slots=np.asarray(slots, dtype=np.float64).reshape(-1, 3), trees=tree_arr,
+                 site_slots=np.asarray(sites, dtype=np.float64).reshape(-1, 3),
                  extent=(float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1])))
 
 
@@ -356,7 +380,8 @@ def _fill_riverbank(b: _Builder, rng, quad, edges, trees, block: float):
         b.cyl(pt[0], pt[1], 0.0, rng.uniform(5, 8), 0.1, POLE)
 
 
-def _fill_block(b: _Builder, rng, p: dict, quad, edges, slots: list, trees: list):
+def _fill_block(b: _Builder, rng, p: dict, quad, edges, slots: list, trees: list,
+                sites: list):
     """Buildings along the four inset edges of a block, sidewalk trees, poles and parking."""
     curb = _offset_corners(quad, np.array([e[0] for e in edges]))
     line = _offset_corners(quad, np.array([e[0] + e[1] for e in edges]))
@@ -388,6 +413,9 @@ def _fill_block(b: _Builder, rng, p: dict, quad, edges, slots: list, trees: list
             pt = ca + cu * s + cin * 0.35
             b.cyl(pt[0], pt[1], 0.0, rng.uniform(4.5, 9.0), rng.uniform(0.08, 0.16), POLE)
             s += p["pole_spacing"] * rng.uniform(0.7, 1.4)
+        for s in np.arange(10.0, clen - 10.0, 14.0):
+            pt = ca + cu * s + cin * max(sw - 0.6, 1.2)      # on the sidewalk, by the facades
+            sites.append((pt[0], pt[1], yaw))
         if hw > 5.6:
             for s in np.arange(8.0, clen - 8.0, 6.0):
                 pt = ca + cu * s - cin * 1.15
