@@ -9,8 +9,9 @@ import pytest
 from lifelongpr.cli import main
 from lifelongpr.errors import DataError
 from lifelongpr.evaluation import RecallMatrix
-from lifelongpr.evaluation.report import (comparison_table, load_runs, plot_heatmaps,
-                                          plot_recall_over_stages, write_report)
+from lifelongpr.evaluation.report import (allocation_table, comparison_table, load_runs,
+                                          plot_allocation, plot_heatmaps, plot_recall_over_stages,
+                                          write_report)
 
 ENVS = ["oxford", "dcc", "riverside"]
 N = None
@@ -110,3 +111,37 @@ def test_report_command(run_root, tmp_path, capsys):
     assert "(2 seeds)" in printed and (out / "comparison.csv").is_file()
     assert main(["report", str(tmp_path / "absent"), "--out", str(out)]) == 2
     assert "absent" in capsys.readouterr().err
+
+
+def _with_quotas(folder, label, infoq, quotas):
+    data = json.loads((folder / "results.json").read_text())
+    data["label"] = label
+    data["config"]["memory"] = {"infoq": infoq}
+    for stage, q in zip(data["stages"], quotas):
+        stage["memory_quotas"] = q
+    (folder / "results.json").write_text(json.dumps(data))
+
+
+def test_allocation_chart_with_and_without_infoq(run_root, tmp_path):
+    # the last stage's quotas are never read: the memory is not updated after the last stage
+    _with_quotas(run_root / "lifelongpr_s0", "lifelongpr", True,
+                 [{"oxford": 256}, {"oxford": 160, "dcc": 96}, {"oxford": 1, "dcc": 1, "riverside": 1}])
+    _write_run(run_root / "uniform_s0", "lifelongpr", 0, MATRICES[("lifelongpr", 0)])
+    _with_quotas(run_root / "uniform_s0", "no-infoq", False,
+                 [{"oxford": 256}, {"oxford": 128, "dcc": 128}, {}])
+    runs = {r.method: r for r in load_runs([run_root])}
+    assert allocation_table(runs["lifelongpr"]) == [{"oxford": 256}, {"oxford": 160, "dcc": 96}]
+    assert allocation_table(runs["ft"]) == []
+    png = plot_allocation(list(runs.values()), tmp_path / "alloc.png")
+    assert png.read_bytes()[:4] == b"\x89PNG"
+    out = tmp_path / "report"
+    write_report([run_root], out)
+    assert (out / "allocation_synth-seq1_minkloc3d.png").is_file()
+    with pytest.raises(DataError, match="replay memory"):
+        plot_allocation([runs["ft"]], tmp_path / "none.png")
+
+
+def test_no_allocation_chart_without_memory(run_root, tmp_path):
+    out = tmp_path / "report"
+    write_report([run_root], out)
+    assert not (out / "allocation_synth-seq1_minkloc3d.png").exists()

@@ -284,6 +284,8 @@ class LifelongRun:
                 "memory_seconds": memory_seconds,
                 "seconds": train_seconds + eval_seconds + memory_seconds,
                 "memory_quotas": dict(memory.quotas) if self.strategy.uses_memory else {},
+                # the information quantity behind each quota (None where InfoQ allocation is off)
+                "memory_infoq": dict(memory.infoqs) if self.strategy.uses_memory else {},
             })
             summary = ", ".join(f"{k} {v:.1f}" for k, v in row.items())
             tqdm.write(f"[{cfg.method.get('name')}] stage {stage + 1}/{T} {env.name}: R@1 {summary} "

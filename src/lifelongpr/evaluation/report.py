@@ -1,4 +1,5 @@
-"""Reports over finished runs: comparison tables, recall-matrix heatmaps, recall over stages.
+"""Reports over finished runs: comparison tables, recall-matrix heatmaps, recall over stages and
+replay allocation charts.
 
 A run directory holds a ``results.json`` (written by the lifelong runner) with at least
 ``protocol``, ``method``, ``backbone``, ``environments`` and ``recall_matrix``; ``seed`` (or
@@ -336,6 +337,64 @@ def plot_recall_over_stages(runs: Iterable[Run], path) -> Path:
     return _save_figure(fig, path)
 
 
+def allocation_table(run: Run) -> list[dict[str, int]]:
+    """The replay quotas of ``run`` after each memory update: one ``{environment: pairs}`` per
+    stage that updated the memory (every stage but the last). Empty for runs without memory."""
+    out = []
+    for stage in run.stages[:-1] if run.stages else []:
+        quotas = stage.get("memory_quotas") if isinstance(stage, Mapping) else None
+        if quotas:
+            out.append({str(k): int(v) for k, v in quotas.items()})
+    return out
+
+
+def plot_allocation(runs: Iterable[Run], path) -> Path:
+    """Replay samples per environment after each memory update: one panel per method or
+    variant (the first seed's run), one stacked bar per stage, each environment's share
+    annotated. Comparing a run with ``memory.infoq=true`` against one with ``false`` gives
+    the paper's allocation figure (with and without information quantity). Writes a PNG."""
+    import matplotlib  # noqa: PLC0415 - lazy
+
+    runs = list(runs)
+    panels = [(label, members[0], allocation_table(members[0])) for label, members in _panels(runs)]
+    panels = [p for p in panels if p[2]]
+    if not panels:
+        raise DataError("plot_allocation: none of the runs keeps a replay memory (no memory_quotas)")
+    envs = _common_environments([p[1] for p in panels], "plot_allocation")
+    colours = matplotlib.colormaps["tab10"]
+    fig = _new_figure(2.4 * len(panels) + 1.8, 3.2, layout="constrained")
+    axes = fig.subplots(1, len(panels), squeeze=False, sharey=True)[0]
+    for ax, (label, run, table) in zip(axes, panels):
+        bottoms = np.zeros(len(table))
+        xs = np.arange(len(table))
+        for e, env in enumerate(envs):
+            values = np.array([row.get(env, 0) for row in table], dtype=float)
+            if not values.any():
+                continue
+            ax.bar(xs, values, bottom=bottoms, color=colours(e % 10), label=env, width=0.7)
+            for x, v, b in zip(xs, values, bottoms):
+                if v > 0:
+                    ax.text(x, b + v / 2, f"{int(v)}", ha="center", va="center", fontsize=7)
+            bottoms += values
+        infoq = run.data.get("config", {}).get("memory", {}).get("infoq") \
+            if isinstance(run.data.get("config"), Mapping) else None
+        title = label if infoq is None else f"{label} (InfoQ {'on' if infoq else 'off'})"
+        ax.set_title(title, fontsize=9)
+        ax.set_xticks(xs, [f"after {envs[t]}" for t in range(len(table))], rotation=45, ha="right",
+                      fontsize=7)
+        ax.tick_params(axis="y", labelsize=7)
+    axes[0].set_ylabel("replay place pairs", fontsize=8)
+    handles, labels = [], []
+    for ax in axes:
+        for h, lab in zip(*ax.get_legend_handles_labels()):
+            if lab not in labels:
+                handles.append(h)
+                labels.append(lab)
+    fig.legend(handles, labels, loc="outside right center", fontsize=7, frameon=False)
+    fig.suptitle("Replay samples per environment after each stage", fontsize=10)
+    return _save_figure(fig, path)
+
+
 # -- whole report -----------------------------------------------------------------------------
 def _slug(text: str) -> str:
     slug = re.sub(r"[^A-Za-z0-9._-]+", "-", text).strip("-.")
@@ -355,8 +414,9 @@ def _write_text(path: Path, text: str) -> None:
 
 
 def write_report(dirs, out, forgetting: str = "paper") -> str:
-    """Write ``comparison.md``, ``comparison.csv``, ``heatmaps_<protocol>_<backbone>.png`` and
-    ``recall_over_stages_<protocol>_<backbone>.png`` into ``out``; return the markdown table."""
+    """Write ``comparison.md``, ``comparison.csv``, ``heatmaps_<protocol>_<backbone>.png``,
+    ``recall_over_stages_<protocol>_<backbone>.png`` and, when some run keeps a replay memory,
+    ``allocation_<protocol>_<backbone>.png`` into ``out``; return the markdown table."""
     runs = load_runs(dirs)
     out = Path(out)
     if out.exists() and not out.is_dir():
@@ -372,4 +432,6 @@ def write_report(dirs, out, forgetting: str = "paper") -> str:
         name = f"{_slug(protocol)}_{_slug(backbone)}"
         plot_heatmaps(members, out / f"heatmaps_{name}.png")
         plot_recall_over_stages(members, out / f"recall_over_stages_{name}.png")
+        if any(allocation_table(r) for r in members):
+            plot_allocation(members, out / f"allocation_{name}.png")
     return table
