@@ -12,7 +12,7 @@ def add_arguments(parser) -> None:
     what.add_argument("--domain", help="one domain preset, e.g. oxford-like (see --list)")
     what.add_argument("--protocol", help="a protocol preset: synth-seq1 or synth-seq2")
     what.add_argument("--list", action="store_true", help="list domains, protocols and scales")
-    parser.add_argument("--scale", default="tiny", help="tiny | small | full (default tiny)")
+    parser.add_argument("--scale", default="tiny", help="tiny | demo | small | full (default tiny)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", help="output folder (the data root of the protocol)")
     parser.add_argument("--caster", default="auto", help="auto | embree | numpy")

@@ -10,8 +10,13 @@ overrides:
   - train.milestones=[4]
   - train.first_stage_epochs=8
   - train.first_stage_milestones=[6]
-  - train.batch_size=16
-  - train.batch_size_limit=32
+  # small batches at a higher rate: about 19 steps per epoch instead of 9, so each stage moves the
+  # model as far towards its environment as the 10-minute budget allows. With fewer, smaller
+  # steps every stage is still underfitted, training on any environment helps all of them, and
+  # fine-tuning shows no forgetting (F -1.8 at batch 16-32 and lr 1e-3, seed 0; see the README)
+  - train.batch_size=8
+  - train.batch_size_limit=8
+  - train.lr=3e-3
   - memory.k_total=32
 method_overrides:
   lifelongpr:

@@ -12,17 +12,20 @@ from ...errors import ConfigError
 # ----------------------------------------------------------------------------------------------
 # scales: runs x submaps per run, for the training region and the test region of every domain.
 # multi-session domains use test_runs x test_submaps; single-session ones (MulRan-like) use
-# single_runs x single_submaps (each run loops over its route, so it revisits itself).
+# single_runs x single_submaps (each run loops single_laps times over its route, so it revisits
+# itself).
 SCALES: dict[str, dict[str, int]] = {
     "tiny": dict(train_runs=2, train_submaps=8, test_runs=2, test_submaps=8,
-                 single_runs=1, single_submaps=40),
-    # `lifelongpr demo`: the four synth-seq1 domains trained three times over in under 10 minutes
-    "demo": dict(train_runs=3, train_submaps=40, test_runs=3, test_submaps=50,
-                 single_runs=1, single_submaps=90),
+                 single_runs=1, single_submaps=40, single_laps=2),
+    # `lifelongpr demo`: the four synth-seq1 domains trained three times over in under 10 minutes.
+    # Three laps per single-session run: two thirds of its scans are revisit queries, so the
+    # MulRan-like recalls are not left to a few dozen queries
+    "demo": dict(train_runs=2, train_submaps=75, test_runs=3, test_submaps=50,
+                 single_runs=2, single_submaps=150, single_laps=3),
     "small": dict(train_runs=4, train_submaps=50, test_runs=3, test_submaps=50,
-                  single_runs=2, single_submaps=80),
+                  single_runs=2, single_submaps=80, single_laps=3),
     "full": dict(train_runs=8, train_submaps=500, test_runs=6, test_submaps=200,
-                 single_runs=2, single_submaps=1500),
+                 single_runs=2, single_submaps=1500, single_laps=2),
 }
 
 

@@ -97,7 +97,8 @@ def plan_domain(name: str, scale="tiny", seed: int = 0) -> DomainPlan:
     train_len = n_train * spec.spacing_train + window + 2 * spec.spacing_train
     if single:
         n_test = sizes["single_submaps"]
-        test_len = n_test * spec.spacing_test / 2.0
+        # a loop driven single_laps times (at least 1.4 laps on the shortest route)
+        test_len = n_test * spec.spacing_test / sizes.get("single_laps", 2)
     else:
         test_len = n_test * spec.spacing_test + window + 2 * spec.spacing_test
     train_world = build_world(spec.style, int(np.random.SeedSequence([seed, dcode, 1]).generate_state(1)[0]),
