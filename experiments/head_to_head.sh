@@ -9,10 +9,16 @@ seeds=${2:-"0 1 2"}
 for protocol in synth-seq1 synth-seq2; do
   lifelongpr generate --protocol "$protocol" --scale small --seed 0 --out "data/$protocol"
   for seed in $seeds; do
-    for method in ft incloud ccl lifelongpr joint; do
+    # ft trains the base model (first stage) that incloud, joint and lifelongpr start from, as the
+    # paper starts every method from one backbone trained on the first environment; ccl trains
+    # its first stage with its own contrastive objective
+    base="$out/$protocol/ft-seed$seed/stage_0.pt"
+    for method in ft incloud joint ccl lifelongpr; do
+      shared=()
+      case $method in incloud|joint|lifelongpr) shared=(--set "base_model=$base") ;; esac
       lifelongpr run --protocol "data/$protocol/protocol.yaml" --method "$method" --backbone minkloc3d \
         --config configs/experiments/small.yaml --seed "$seed" --quiet \
-        --out "$out/$protocol/$method-seed$seed"
+        --out "$out/$protocol/$method-seed$seed" "${shared[@]}"
     done
   done
   lifelongpr report "$out/$protocol" --out "$out/$protocol/report"

@@ -124,6 +124,30 @@ def test_resume_refuses_another_configuration(protocol, tmp_path, capsys):
     assert "train.lr" in err and "memory.tau" in err
 
 
+def test_shared_base_model_gives_the_same_run(protocol, tmp_path, capsys):
+    """InCloud started from FT's stage_0.pt reaches exactly the recall matrix of an InCloud run
+    that trains its first stage itself (same seed, CPU): sharing the base changes nothing."""
+    two = _two_env_protocol(protocol, tmp_path)
+    assert main(_run_args(two, "ft", tmp_path / "ft")) == 0
+    base = tmp_path / "ft" / "stage_0.pt"
+    assert main(_run_args(two, "incloud", tmp_path / "own")) == 0
+    assert main(_run_args(two, "incloud", tmp_path / "shared", [f"base_model={base}"])) == 0
+    own = json.loads((tmp_path / "own" / "results.json").read_text())
+    shared = json.loads((tmp_path / "shared" / "results.json").read_text())
+    assert shared["recall_matrix"] == own["recall_matrix"]
+    assert shared["stages"][0]["base_model"] == str(base) and own["stages"][0]["base_model"] is None
+    assert not any(json.loads(line)["stage"] == 0 for line in
+                   (tmp_path / "shared" / "metrics.jsonl").read_text().splitlines())
+    capsys.readouterr()
+    # refused: another recipe for the first stage, a model of two environments, CCL
+    assert main(_run_args(two, "incloud", tmp_path / "lr", [f"base_model={base}", "train.lr=0.01"])) != 0
+    assert "train.lr" in capsys.readouterr().err
+    assert main(_run_args(two, "ft", tmp_path / "two", [f"base_model={tmp_path / 'ft' / 'model.pt'}"])) != 0
+    assert "first environment only" in capsys.readouterr().err
+    assert main(_run_args(two, "ccl", tmp_path / "ccl", [f"base_model={base}"])) != 0
+    assert "own objective" in capsys.readouterr().err
+
+
 def test_resume_without_checkpoint_is_an_error(protocol, tmp_path, capsys):
     two = _two_env_protocol(protocol, tmp_path)
     assert main(_run_args(two, "ft", tmp_path / "fresh") + ["--resume"]) != 0
@@ -229,3 +253,9 @@ def test_demo_end_to_end_on_tiny_settings(tmp_path, capsys):
     report = tmp_path / "demo" / "report"
     assert (report / "comparison.md").is_file()
     assert list(report.glob("heatmaps_*.png")) and list(report.glob("recall_over_stages_*.png"))
+    # LifelongPR started from FT's first-stage model instead of training its own
+    runs = tmp_path / "demo" / "runs"
+    ours = json.loads((runs / "lifelongpr" / "results.json").read_text())
+    ft = json.loads((runs / "ft" / "results.json").read_text())
+    assert ours["stages"][0]["base_model"] == str(runs / "ft" / "stage_0.pt")
+    assert ours["recall_matrix"][0] == ft["recall_matrix"][0]

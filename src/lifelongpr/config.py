@@ -278,6 +278,11 @@ class RunConfig:
     memory: MemoryConfig = field(default_factory=MemoryConfig)
     # The method's own hyperparameters; the strategy validates them with its own dataclass.
     method: dict = field(default_factory=lambda: {"name": "ft"})
+    # A model already trained on the first environment by a run of the same training settings
+    # (another method's DIR/stage_0.pt): loaded instead of training the first stage again, which
+    # is still evaluated. The paper starts every method from one base model; a batch of runs
+    # trains it once. Empty: train the first stage.
+    base_model: str = ""
 
 
 def load_config(path: str | Path | None = None, overrides: list[str] | None = None,

@@ -2,6 +2,8 @@
 
 Generates ``synth-seq1`` at the demo scale, runs FT, InCloud and LifelongPR on MinkLoc3D, prints
 the comparison table and writes the recall-matrix heatmaps. Settings: configs/experiments/demo.yaml.
+The methods whose first stage is plain training share one base model (the first one's
+``stage_0.pt``), as the paper starts every method from one backbone trained on Oxford.
 Every step is resumable: run it again to continue an interrupted demo.
 """
 
@@ -38,6 +40,9 @@ def run(args) -> int:
     run_dirs = []
     from ..engine.runner import LifelongRun
 
+    # the methods whose first stage is plain training start from one base model, trained by the
+    # first of them (as the paper starts every method from one Oxford-trained backbone)
+    base_model = None
     for method in methods:
         ns = argparse.Namespace(protocol=str(protocol_path), data_root=None, backbone=settings["backbone"],
                                 out=str(out / "runs" / method), config=None,
@@ -45,8 +50,18 @@ def run(args) -> int:
                                 + list((settings.get("method_overrides") or {}).get(method, [])),
                                 seed=int(settings.get("seed", 0)), device=args.device, precision=None)
         cfg = assemble_config(ns, method)
-        print(f"[demo] {method}: training on {' -> '.join(LifelongRun(cfg, ns.out, progress=False).protocol.names)}")
-        LifelongRun(cfg, ns.out, progress=not args.quiet).run()
+        run = LifelongRun(cfg, ns.out, progress=not args.quiet)
+        shares_base = run.strategy.plain_first_stage and settings.get("share_base_model", True)
+        if shares_base and base_model is not None:
+            ns.overrides.append(f"base_model={base_model}")
+            cfg = assemble_config(ns, method)
+            run = LifelongRun(cfg, ns.out, progress=not args.quiet)
+        print(f"[demo] {method}: training on {' -> '.join(run.protocol.names)}"
+              + (f" (first stage: {method if base_model is None else 'the shared base model'})"
+                 if shares_base else ""))
+        run.run()
+        if shares_base and base_model is None:
+            base_model = str(Path(ns.out) / "stage_0.pt")
         run_dirs.append(ns.out)
     table = write_report(run_dirs, out / "report")
     print(table)

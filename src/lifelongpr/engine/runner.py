@@ -177,6 +177,9 @@ class LifelongRun:
         policy = SelectionPolicy(select=mcfg.select, forget=mcfg.forget, infoq=mcfg.infoq, tau=mcfg.tau,
                                  alpha=mcfg.alpha, gamma=mcfg.gamma, eps=mcfg.eps, d_thr=mcfg.d_thr)
         prompt_cfg = self._prompt_cfg()
+        # (a run resumed past its first stage no longer needs the base model's file)
+        base_state = (self._load_base_model(model)
+                      if cfg.base_model and (state is None or int(state["stage"]) == 0) else None)
         matrix: list[list[float | None]] = [[None] * T for _ in range(T)]
         stages: list[dict] = []
         stage, phase_index, phase_state = 0, 0, None
@@ -240,6 +243,10 @@ class LifelongRun:
                     sources.append(TrainingSource("replay", memory.replay_tuples(), is_replay=True))
 
             phases = self.strategy.phases(stage)
+            if stage == 0 and base_state is not None:
+                # the first stage's training is the base model's (checked to be the same recipe)
+                model.load_state_dict(base_state)
+                phases = []
             while phase_index < len(phases):
                 phase = phases[phase_index]
 
@@ -286,10 +293,13 @@ class LifelongRun:
                 "memory_quotas": dict(memory.quotas) if self.strategy.uses_memory else {},
                 # the information quantity behind each quota (None where InfoQ allocation is off)
                 "memory_infoq": dict(memory.infoqs) if self.strategy.uses_memory else {},
+                "base_model": cfg.base_model if stage == 0 and base_state is not None else None,
             })
             summary = ", ".join(f"{k} {v:.1f}" for k, v in row.items())
+            trained = (f"base model {cfg.base_model}" if stage == 0 and base_state is not None
+                       else f"{train_seconds:.0f}s train")
             tqdm.write(f"[{cfg.method.get('name')}] stage {stage + 1}/{T} {env.name}: R@1 {summary} "
-                       f"({train_seconds:.0f}s train, {eval_seconds:.0f}s eval)")
+                       f"({trained}, {eval_seconds:.0f}s eval)")
             stage += 1
             phase_index = 0
             stage_start_state = None
@@ -323,6 +333,45 @@ class LifelongRun:
         return results
 
     # ------------------------------------------------------------------------------------------
+
+    def _load_base_model(self, model) -> dict:
+        """The weights of ``cfg.base_model``, checked to be what this run's first stage would
+        train: a plain first stage, the same first environment, backbone, seed and ``train``
+        settings. Anything else is refused, naming what differs."""
+        from ..models.registry import model_spec
+        from ..strategies import STRATEGIES
+
+        path = Path(self.cfg.base_model)
+        method = self.cfg.method.get("name")
+        if not self.strategy.plain_first_stage:
+            raise ConfigError(f"base_model: {method} trains its first stage with its own objective, "
+                              f"so a shared base model would replace it; train {method}'s first stage")
+        state = load_checkpoint(path)
+        if state.get("kind") != "model":
+            raise CheckpointError(f"{path}: base_model must be a model file (a run's stage_0.pt), "
+                                  f"not a run checkpoint")
+        first = self.protocol.names[0]
+        if state.get("environments") != [first]:
+            raise CheckpointError(f"{path}: trained on {state.get('environments')}; base_model needs a "
+                                  f"model trained on the first environment only ({first!r})")
+        if state.get("prompt"):
+            raise CheckpointError(f"{path}: has a prompt module; a base model is a plain backbone")
+        if state.get("model") != model_spec(model.backbone):
+            raise CheckpointError(f"{path}: a {state.get('model', {}).get('name')} model with "
+                                  f"{state.get('model', {}).get('config')}; this run builds "
+                                  f"{model_spec(model.backbone)}")
+        stored = state.get("config") or {}
+        base_method = (stored.get("method") or {}).get("name")
+        if base_method not in STRATEGIES or not STRATEGIES[base_method].plain_first_stage:
+            raise CheckpointError(f"{path}: written by a {base_method!r} run, whose first stage is "
+                                  f"not plain training")
+        differ = []
+        for key in ("seed", "train", "model"):
+            differ += _diff_keys({key: stored.get(key)}, {key: self.config_dict.get(key)})
+        if differ:
+            raise CheckpointError(f"{path}: its first stage was trained with other settings (keys "
+                                  f"that differ: {', '.join(differ)}); train the first stage instead")
+        return state["state"]
 
     def _prompt_cfg(self) -> dict:
         params = getattr(self.strategy, "params", None)

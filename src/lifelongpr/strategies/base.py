@@ -64,6 +64,9 @@ class Strategy:
     replay_fraction: float | None = None
     # Train on every environment seen so far instead of only the current one (Joint).
     trains_on_all_seen = False
+    # The first stage is plain triplet training with the shared `train` settings, so its model
+    # can be shared between methods (RunConfig.base_model).
+    plain_first_stage = True
 
     @dataclass
     class Params:

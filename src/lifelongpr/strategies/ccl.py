@@ -39,6 +39,7 @@ class _QueryEncoder(torch.nn.Module):
 
 class CCL(Strategy):
     name = "ccl"
+    plain_first_stage = False  # its first stage already trains with InfoNCE and its own optimiser
     uses_memory = True
     replay_fraction = 0.5
 
