@@ -255,3 +255,13 @@ def test_inhouse_like_has_three_test_areas_of_their_own_style():
     assert len({r.name for r in plan.runs}) == len(plan.runs)
     names = [e["name"] for e in evaluation_entries(synth.DOMAINS["inhouse-like"], plan.sizes)]
     assert names == ["inhouse_university", "inhouse_residential", "inhouse_business"]
+
+
+def test_domain_shift_matrix_covers_test_areas_and_single_sessions(data):
+    out, _ = data
+    domains = ["inhouse-like", "dcc-like"]
+    result = synth.domain_shift_matrix(out, domains)
+    matrix = np.asarray(result["matrix"])
+    assert result["domains"] == domains and matrix.shape == (2, 2)
+    assert np.isfinite(matrix).all() and ((0 <= matrix) & (matrix <= 100)).all()
+    assert result["in_domain"] == pytest.approx(np.mean(np.diag(matrix)), abs=0.01)

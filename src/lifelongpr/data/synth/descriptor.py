@@ -116,6 +116,7 @@ def domain_shift_matrix(root, domains, **bev) -> dict:
     """
     from pathlib import Path
 
+    from ...errors import DataError
     from ..benchmark import load_evaluation_sets, load_training_tuples
     from ..clouds import read_cloud
     from .domains import DOMAINS
@@ -133,15 +134,19 @@ def domain_shift_matrix(root, domains, **bev) -> dict:
                                           [t.positives for t in tuples])
         spec = DOMAINS[name]
         if spec.mode == "multi-session":
-            sets = load_evaluation_sets(folder / "evaluation_database.pickle",
-                                        folder / "evaluation_query.pickle", root=folder)
-            evals[name] = ("multi", [describe(r.paths) for r in sets.database],
-                           [describe(r.paths) for r in sets.queries], sets.true_neighbours)
+            # one database / query pair, or one per test area (In-house-like), averaged
+            areas = []
+            for db in sorted(folder.glob("evaluation*_database.pickle")):
+                sets = load_evaluation_sets(db, db.with_name(db.name.replace("_database", "_query")),
+                                            root=folder)
+                areas.append(([describe(r.paths) for r in sets.database],
+                              [describe(r.paths) for r in sets.queries], sets.true_neighbours))
+            if not areas:
+                raise DataError(f"{folder}: no evaluation*_database.pickle")
+            evals[name] = ("multi", areas)
         else:
             runs = []
             for p in sorted(folder.glob("evaluation_*.pickle")):
-                if p.name == "evaluation_database.pickle":
-                    continue
                 run = load_evaluation_sets(p, root=folder).database[0]
                 runs.append((describe(run.paths), run.positions, np.asarray(run.timestamps, float)))
             evals[name] = ("single", runs, spec.thresholds)
@@ -150,7 +155,8 @@ def domain_shift_matrix(root, domains, **bev) -> dict:
         for b, nb in enumerate(domains):
             ev = evals[nb]
             if ev[0] == "multi":
-                matrix[a, b] = descriptor_recall(ev[1], ev[2], ev[3], stats[na])
+                matrix[a, b] = float(np.mean([descriptor_recall(db, qs, tn, stats[na])
+                                              for db, qs, tn in ev[1]]))
             else:
                 th = ev[2]
                 matrix[a, b] = float(np.mean([single_session_recall(
