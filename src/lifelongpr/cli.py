@@ -24,6 +24,7 @@ COMMANDS = {
     "report": "compare run directories: tables, recall-matrix heatmaps, recall over stages",
     "metrics": "mR@1, mIR@1 and F of a recall matrix (JSON file or results.json)",
     "query": "describe a cloud with a trained model and find its nearest places in a map",
+    "validation-split": "hold out a validation split of every environment's training runs, as a protocol",
 }
 
 
@@ -46,7 +47,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 2
     name = argv[0]
-    module = importlib.import_module(f"lifelongpr.commands.{name}")
+    module = importlib.import_module(f"lifelongpr.commands.{name.replace('-', '_')}")
     sub = argparse.ArgumentParser(prog=f"lifelongpr {name}", description=COMMANDS[name])
     module.add_arguments(sub)
     args = sub.parse_args(argv[1:])
