@@ -118,6 +118,11 @@ def test_resume_refuses_another_configuration(protocol, tmp_path, capsys):
     two = _two_env_protocol(protocol, tmp_path)
     out = tmp_path / "run"
     assert main(_run_args(two, "ft", out)) == 0
+    # a run written before a configuration key existed holds it at its default: still the same run
+    stored = json.loads((out / "config.json").read_text())
+    del stored["config"]["base_model"]
+    (out / "config.json").write_text(json.dumps(stored))
+    assert main(_run_args(two, "ft", out)) == 0
     code = main(_run_args(two, "ft", out, ["train.lr=0.01", "memory.tau=2"]) + ["--resume"])
     assert code != 0
     err = capsys.readouterr().err

@@ -18,7 +18,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from ..config import RunConfig, to_dict
+from ..config import RunConfig, merge_dicts, to_dict
 from ..data.protocol import Protocol, check_protocol_data, load_protocol
 from ..errors import CheckpointError, ConfigError
 from .checkpoint import load_checkpoint, save_checkpoint
@@ -128,7 +128,9 @@ class LifelongRun:
         if not path.is_file():
             return
         stored = json.loads(path.read_text())
-        differ = _diff_keys(stored.get("config", {}), self.config_dict)
+        # a key added to the configuration after the run was written counts as its default value
+        stored_config = merge_dicts(to_dict(RunConfig()), stored.get("config", {}))
+        differ = _diff_keys(stored_config, self.config_dict)
         if stored.get("environments") != self.protocol.names:
             differ.append("protocol.environments")
         if differ:
