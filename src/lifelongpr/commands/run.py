@@ -19,6 +19,7 @@ def run(args) -> int:
 
     cfg = assemble_config(args, args.method)
     runner = LifelongRun(cfg, args.out, progress=not args.quiet)
+    runner.check_same_config()  # before saying "skipped": a finished run of another configuration is an error
     if runner.status() == "finished":
         print(f"{args.out}: finished run, skipped (delete it to run again)")
     results = runner.run(resume=True if args.resume else None)
