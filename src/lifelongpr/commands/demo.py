@@ -39,6 +39,7 @@ def run(args) -> int:
     methods = args.methods.split(",") if args.methods else list(settings["methods"])
     run_dirs = []
     from ..engine.runner import LifelongRun
+    from ..strategies import STRATEGIES
 
     # the methods whose first stage is plain training start from one base model, trained by the
     # first of them (as the paper starts every method from one Oxford-trained backbone)
@@ -49,13 +50,11 @@ def run(args) -> int:
                                 overrides=list(settings.get("overrides", []))
                                 + list((settings.get("method_overrides") or {}).get(method, [])),
                                 seed=int(settings.get("seed", 0)), device=args.device, precision=None)
-        cfg = assemble_config(ns, method)
-        run = LifelongRun(cfg, ns.out, progress=not args.quiet)
-        shares_base = run.strategy.plain_first_stage and settings.get("share_base_model", True)
+        strategy = STRATEGIES.get(method)  # an unknown method is reported by assemble_config
+        shares_base = strategy is not None and strategy.plain_first_stage
         if shares_base and base_model is not None:
             ns.overrides.append(f"base_model={base_model}")
-            cfg = assemble_config(ns, method)
-            run = LifelongRun(cfg, ns.out, progress=not args.quiet)
+        run = LifelongRun(assemble_config(ns, method), ns.out, progress=not args.quiet)
         print(f"[demo] {method}: training on {' -> '.join(run.protocol.names)}"
               + (f" (first stage: {method if base_model is None else 'the shared base model'})"
                  if shares_base else ""))

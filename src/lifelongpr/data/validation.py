@@ -26,6 +26,7 @@ import numpy as np
 from ..errors import DataError
 from .benchmark import (EvaluationRun, EvaluationSets, TrainingTuple, load_training_tuples,
                         write_evaluation_sets, write_training_tuples)
+from .prepare import build_evaluation_sets
 from .protocol import Protocol, load_protocol
 
 
@@ -112,25 +113,11 @@ def split_validation(tuples: Sequence[TrainingTuple], buffer: float, true_neighb
     database = [EvaluationRun(paths=[tuples[i].path for i in m], positions=positions[m],
                               timestamps=np.array([tuples[i].timestamp for i in m], np.int64))
                 for m in members]
-    neighbours = []
-    for j, mj in enumerate(members):
-        per_query = []
-        for q in mj:
-            found = {}
-            for r, mr in enumerate(members):
-                if r == j:
-                    continue
-                d = np.linalg.norm(positions[mr] - positions[q], axis=1)
-                close = np.nonzero(d <= true_neighbour)[0].astype(np.int64)
-                if len(close):
-                    found[r] = close
-            per_query.append(found)
-        neighbours.append(per_query)
-    if not any(found for per_query in neighbours for found in per_query):
+    sets = build_evaluation_sets(database, database, true_neighbour_radius=true_neighbour)
+    if not any(len(idx) for per_query in sets.true_neighbours for found in per_query
+               for idx in found.values()):
         raise DataError(f"{source}: no held-out submap has a true neighbour in another run within "
                         f"{true_neighbour} m; the validation set would measure nothing")
-    sets = EvaluationSets(mode="multi-session", database=database, queries=database,
-                          true_neighbours=neighbours)
     return ValidationSplit(train=train, validation=sets, held_out=len(held),
                            buffer=n - len(held) - len(train))
 

@@ -245,7 +245,8 @@ class LifelongRun:
                     sources.append(TrainingSource("replay", memory.replay_tuples(), is_replay=True))
 
             phases = self.strategy.phases(stage)
-            if stage == 0 and base_state is not None:
+            from_base = stage == 0 and base_state is not None
+            if from_base:
                 # the first stage's training is the base model's (checked to be the same recipe)
                 model.load_state_dict(base_state)
                 phases = []
@@ -295,11 +296,10 @@ class LifelongRun:
                 "memory_quotas": dict(memory.quotas) if self.strategy.uses_memory else {},
                 # the information quantity behind each quota (None where InfoQ allocation is off)
                 "memory_infoq": dict(memory.infoqs) if self.strategy.uses_memory else {},
-                "base_model": cfg.base_model if stage == 0 and base_state is not None else None,
+                "base_model": cfg.base_model if from_base else None,
             })
             summary = ", ".join(f"{k} {v:.1f}" for k, v in row.items())
-            trained = (f"base model {cfg.base_model}" if stage == 0 and base_state is not None
-                       else f"{train_seconds:.0f}s train")
+            trained = f"base model {cfg.base_model}" if from_base else f"{train_seconds:.0f}s train"
             tqdm.write(f"[{cfg.method.get('name')}] stage {stage + 1}/{T} {env.name}: R@1 {summary} "
                        f"({trained}, {eval_seconds:.0f}s eval)")
             stage += 1
