@@ -264,3 +264,35 @@ def test_demo_end_to_end_on_tiny_settings(tmp_path, capsys):
     ft = json.loads((runs / "ft" / "results.json").read_text())
     assert ours["stages"][0]["base_model"] == str(runs / "ft" / "stage_0.pt")
     assert ours["recall_matrix"][0] == ft["recall_matrix"][0]
+
+
+def test_transfer_matrix_of_models_trained_on_one_environment_each(protocol, trained, tmp_path, capsys):
+    other = tmp_path / "dcc"
+    args = ["train", "--protocol", str(protocol), "--env", "dcc", "--backbone", "minkloc3d",
+            "--out", str(other), "--quiet"]
+    for item in FAST:
+        args += ["--set", item]
+    assert main(args) == 0
+    out = tmp_path / "transfer.json"
+    assert main(["transfer", "--ckpt", str(trained / "model.pt"), "--ckpt", str(other / "model.pt"),
+                 "--protocol", str(protocol), "--env", "oxford", "--env", "dcc", "--quiet",
+                 "--out", str(out)]) == 0
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert summary == json.loads(out.read_text())
+    assert summary["trained_on"] == ["oxford", "dcc"] and summary["environments"] == ["oxford", "dcc"]
+    own = json.loads((other / "results.json").read_text())["recall_matrix"][0][0]
+    m = summary["matrix"]
+    assert m[1][1] == pytest.approx(own, abs=0.01)
+    assert summary["per_environment"]["dcc"]["advantage"] == pytest.approx(m[1][1] - m[0][1], abs=0.01)
+
+
+def test_transfer_refuses_a_model_of_several_environments(protocol, tmp_path, capsys):
+    from lifelongpr.evaluation.transfer import transfer_summary
+
+    two = tmp_path / "two"
+    assert main(_run_args(_two_env_protocol(protocol, tmp_path), "ft", two)) == 0
+    capsys.readouterr()
+    assert main(["transfer", "--ckpt", str(two / "model.pt"), "--protocol", str(protocol)]) != 0
+    assert "exactly one environment" in capsys.readouterr().err
+    with pytest.raises(Exception, match="several models trained on"):
+        transfer_summary(["a", "a"], ["a"], [[1.0], [2.0]])

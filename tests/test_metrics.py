@@ -149,3 +149,19 @@ def test_metrics_command_bad_file(tmp_path, capsys):
     wrong.write_text(json.dumps({"environments": ["A", "B"], "recall_matrix": [[90, None], [80, None]]}))
     assert main(["metrics", str(wrong)]) == 2
     assert "wrong.json" in capsys.readouterr().err
+
+
+def test_transfer_summary_reads_the_advantage_per_column():
+    from lifelongpr.errors import ConfigError
+    from lifelongpr.evaluation.transfer import transfer_summary
+
+    # column b is harder for everyone; its own model still beats the others on it
+    s = transfer_summary(["a", "b", "c"], ["a", "b", "c"],
+                         [[90, 40, 70], [80, 50, 60], [70, 30, 80]])
+    assert s["per_environment"]["a"] == {"in_domain": 90, "cross_domain": 75, "advantage": 15}
+    assert s["per_environment"]["b"]["advantage"] == pytest.approx(50 - 35)
+    assert s["advantage"] == pytest.approx((15 + 15 + 15) / 3)
+    with pytest.raises(ConfigError, match="expected"):
+        transfer_summary(["a"], ["a", "b"], [[1.0]])
+    # an environment without its own model has no advantage entry
+    assert "b" not in transfer_summary(["a", "c"], ["a", "b"], [[1, 2], [3, 4]])["per_environment"]

@@ -7,6 +7,10 @@ import json
 
 def add_arguments(parser) -> None:
     parser.add_argument("--ckpt", required=True, help="a model.pt (or stage_N.pt) of a run directory")
+    add_evaluation_arguments(parser)
+
+
+def add_evaluation_arguments(parser) -> None:
     parser.add_argument("--protocol", required=True)
     parser.add_argument("--data-root", default=None)
     parser.add_argument("--env", action="append", default=None,
@@ -17,7 +21,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--quiet", action="store_true")
 
 
-def run(args) -> int:
+def evaluate_checkpoint(ckpt, args, echo: bool = True) -> dict:
+    """Recall@1, Recall@1% and the Recall@N curve of the model in ``ckpt`` on each environment of
+    ``args.protocol`` (or ``args.env``), keyed by environment; prints one line per environment."""
     from ..data.protocol import check_protocol_data, load_protocol
     from ..engine.describe import compute_descriptors
     from ..engine.devices import resolve_device, resolve_precision
@@ -26,7 +32,7 @@ def run(args) -> int:
 
     device = resolve_device(args.device)
     precision = resolve_precision(args.precision, device)
-    model, _ = load_trained_model(args.ckpt, device)
+    model, _ = load_trained_model(ckpt, device)
     protocol = load_protocol(args.protocol, args.data_root)
     names = args.env or protocol.names
     envs = [protocol.environment(n) for n in names]
@@ -48,7 +54,12 @@ def run(args) -> int:
             if curves else None,
             "sets": {k: {kk: vv for kk, vv in v.items() if kk != "recall@N"} for k, v in result["sets"].items()},
         }
-        one = "n/a" if result["recall@1%"] is None else f"{result['recall@1%']:.2f}"
-        print(f"{env.name}: Recall@1 {result['recall@1']:.2f}  Recall@1% {one}")
-    print(json.dumps(report))
+        if echo:
+            one = "n/a" if result["recall@1%"] is None else f"{result['recall@1%']:.2f}"
+            print(f"{env.name}: Recall@1 {result['recall@1']:.2f}  Recall@1% {one}")
+    return report
+
+
+def run(args) -> int:
+    print(json.dumps(evaluate_checkpoint(args.ckpt, args)))
     return 0

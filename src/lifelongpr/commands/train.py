@@ -17,6 +17,9 @@ def run(args) -> int:
 
     cfg = assemble_config(args, "ft")
     runner = LifelongRun(cfg, args.out, environments=[args.env], progress=not args.quiet)
+    runner.check_same_config()  # a finished training of another configuration is an error, not reused
+    if runner.status() == "finished":
+        print(f"{args.out}: finished training, skipped (delete it to train again)")
     results = runner.run()
     row = results["stages"][-1]
     print(json.dumps({"environment": args.env, "recall@1": row["recall@1"][args.env],
