@@ -1,14 +1,19 @@
 #!/usr/bin/env bash
-# The paper's Table 4 rows (a)-(f) and Table 5's training strategies, on synth-seq2 (MinkLoc3D).
+# The paper's Table 4 rows (a)-(f), Table 5's training strategies, and the replay-feature choice,
+# on synth-seq2 (MinkLoc3D). Every row is a lifelongpr run with the same plain first stage, so the
+# first row trains it and the others start from its stage_0.pt (base_model); the runs differ only
+# in what happens from the second environment on. Resumable run by run.
 #   bash experiments/ablations.sh [OUT] [SEED]
 set -euo pipefail
 out=${1:-results/ablations}
 seed=${2:-0}
 lifelongpr generate --protocol synth-seq2 --scale small --seed 0 --out data/synth-seq2
+base="$out/a-random-random/stage_0.pt"
 run() {  # name, then --set overrides
   local name=$1; shift
   local sets=()
   for s in "$@"; do sets+=(--set "$s"); done
+  [ "$name" = a-random-random ] || sets+=(--set "base_model=$base")
   lifelongpr run --protocol data/synth-seq2/protocol.yaml --method lifelongpr --backbone minkloc3d \
     --config configs/experiments/small.yaml --seed "$seed" --quiet --out "$out/$name" --set "name=$name" "${sets[@]}"
 }
@@ -18,9 +23,11 @@ run b-random-greedy        memory.select=random memory.forget=greedy memory.info
 run c-greedy-random        memory.select=greedy memory.forget=random memory.infoq=false method.prompt=false
 run d-greedy-greedy        memory.select=greedy memory.forget=greedy memory.infoq=false method.prompt=false
 run e-greedy-infoq         memory.select=greedy memory.forget=greedy memory.infoq=true  method.prompt=false
+# row (f) is the full method, two-stage training: it is also Table 5's two-stage row
 run f-greedy-infoq-prompt  memory.select=greedy memory.forget=greedy memory.infoq=true  method.prompt=true
-# Table 5: training strategies (with the full replay selection)
+# Table 5: the other training strategies (with the full replay selection)
 run strategy-one-stage     method.training_strategy=one-stage
 run strategy-prompt-only   method.training_strategy=prompt-only
-run strategy-two-stage     method.training_strategy=two-stage
+# which features feed InfoQ and the diversity term: the model's descriptors (default) or positions
+run features-position      memory.features=position
 lifelongpr report "$out" --out "$out/report"

@@ -2,11 +2,12 @@
 # Head-to-head: ft / incloud / ccl / lifelongpr / joint on MinkLoc3D, synth-seq1 and synth-seq2,
 # 3 seeds (30 runs), then one report per protocol. Resumable run by run: rerun the script to
 # continue (finished run directories are skipped, unfinished ones resumed).
-#   bash experiments/head_to_head.sh [OUT] [SEEDS]
+#   bash experiments/head_to_head.sh [OUT] [SEEDS] [PROTOCOLS]
 set -euo pipefail
 out=${1:-results/head_to_head}
 seeds=${2:-"0 1 2"}
-for protocol in synth-seq1 synth-seq2; do
+protocols=${3:-"synth-seq1 synth-seq2"}
+for protocol in $protocols; do
   lifelongpr generate --protocol "$protocol" --scale small --seed 0 --out "data/$protocol"
   for seed in $seeds; do
     # ft trains the base model (first stage) that incloud, joint and lifelongpr start from, as the

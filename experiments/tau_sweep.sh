@@ -1,16 +1,20 @@
 #!/usr/bin/env bash
 # The paper's Table 6: the InfoQ allocation temperature tau, without the prompt module, synth-seq2.
 # tau is chosen on a validation split of the training runs (never on the test runs): the sweep
-# runs on that split; the best tau there is the one to use on the test protocol.
+# runs on that split; the best tau there is the one to use on the test protocol. All six runs
+# share the first sweep run's plain first stage (base_model). Resumable run by run.
 #   bash experiments/tau_sweep.sh [OUT] [SEED]
 set -euo pipefail
 out=${1:-results/tau_sweep}
 seed=${2:-0}
 lifelongpr generate --protocol synth-seq2 --scale small --seed 0 --out data/synth-seq2
 lifelongpr validation-split --protocol data/synth-seq2/protocol.yaml --out data/synth-seq2-val
+base="$out/tau-0.5/stage_0.pt"
 for tau in 0.5 1 2 4 8 16; do
+  shared=()
+  [ "$tau" = 0.5 ] || shared=(--set "base_model=$base")
   lifelongpr run --protocol data/synth-seq2-val/protocol.yaml --method lifelongpr --backbone minkloc3d \
     --config configs/experiments/small.yaml --seed "$seed" --quiet --out "$out/tau-$tau" \
-    --set memory.tau=$tau --set method.prompt=false --set "name=tau-$tau"
+    --set memory.tau=$tau --set method.prompt=false --set "name=tau-$tau" "${shared[@]}"
 done
 lifelongpr report "$out" --out "$out/report"
