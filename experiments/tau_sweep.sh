@@ -3,12 +3,15 @@
 # tau is chosen on a validation split of the training runs (never on the test runs): the sweep
 # runs on that split; the best tau there is the one to use on the test protocol. All six runs
 # share the first sweep run's plain first stage (base_model). Resumable run by run.
+# The buffer between held-out and kept training submaps is the true-neighbour radius (25 m): the
+# default (the negative radius, 50-60 m) keeps only 12-38% of the `small` scale's short routes,
+# and on 23-76 training submaps InfoQ is 1.0 everywhere, so every tau gives the same run.
 #   bash experiments/tau_sweep.sh [OUT] [SEED]
 set -euo pipefail
 out=${1:-results/tau_sweep}
 seed=${2:-0}
 lifelongpr generate --protocol synth-seq2 --scale small --seed 0 --out data/synth-seq2
-lifelongpr validation-split --protocol data/synth-seq2/protocol.yaml --out data/synth-seq2-val
+lifelongpr validation-split --protocol data/synth-seq2/protocol.yaml --out data/synth-seq2-val --buffer 25
 base="$out/tau-0.5/stage_0.pt"
 for tau in 0.5 1 2 4 8 16; do
   shared=()

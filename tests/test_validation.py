@@ -74,13 +74,18 @@ def test_split_bad_input():
         split_validation(tuples, 20.0, 10.0)
 
 
-def test_validation_protocol_runs(tmp_path):
+def test_validation_protocol_runs(tmp_path, capsys):
     from lifelongpr.data.synth import generate_protocol
 
     summary = generate_protocol("synth-seq1", tmp_path / "synth", scale="tiny", seed=0, progress=False)
+    # a buffer that drops most of a short route is reported, naming the environment
+    assert main(["validation-split", "--protocol", summary["path"], "--out", str(tmp_path / "lossy"),
+                 "--fraction", "0.25", "--buffer", "10"]) == 0
+    assert "warning: riverside keeps only" in capsys.readouterr().err
     out = tmp_path / "val"
     assert main(["validation-split", "--protocol", summary["path"], "--out", str(out),
                  "--fraction", "0.25", "--buffer", "0"]) == 0
+    assert "warning" not in capsys.readouterr().err
     protocol = load_protocol(out / "protocol.yaml")
     check_protocol_data(protocol)
     assert protocol.names == ["oxford", "dcc", "riverside", "inhouse"]

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 
 HELP = "hold out a validation split of every environment's training runs, as a protocol"
 
@@ -22,6 +23,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "(default: each environment's negative radius, so no leak)")
 
 
+# below this share of its training submaps kept, a split is reported as too lossy to trust
+KEPT_WARNING = 0.5
+
+
 def run(args: argparse.Namespace) -> int:
     from ..data.protocol import check_protocol_data, load_protocol
     from ..data.validation import write_validation_protocol
@@ -33,5 +38,12 @@ def run(args: argparse.Namespace) -> int:
     for env in summary["environments"]:
         print(f"{env['environment']}: {env['train']} training submaps kept, {env['validation']} held out "
               f"over {env['runs']} runs, {env['buffer']} dropped as a buffer")
+        total = env["train"] + env["validation"] + env["buffer"]
+        if env["train"] < KEPT_WARNING * total:
+            # a split that trains on a fraction of the data chooses hyperparameters for another regime
+            print(f"lifelongpr validation-split: warning: {env['environment']} keeps only {env['train']} of "
+                  f"its {total} training submaps: its routes are short for this buffer; give a smaller "
+                  f"--buffer (the true-neighbour radius still keeps validation places out of training) "
+                  f"or use a larger scale", file=sys.stderr)
     print(json.dumps({"protocol": summary["path"]}))
     return 0
