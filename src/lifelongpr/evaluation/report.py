@@ -128,8 +128,12 @@ def load_runs(dirs: Iterable) -> list[Run]:
 
 # -- grouping and tables ----------------------------------------------------------------------
 def _method_rank(method: str) -> tuple:
+    """Known methods in table order, then labels in natural order (tau-2 before tau-16)."""
     low = method.lower()
-    return (METHOD_ORDER.index(low), "") if low in METHOD_ORDER else (len(METHOD_ORDER), low)
+    if low in METHOD_ORDER:
+        return (METHOD_ORDER.index(low), ())
+    parts = re.split(r"(\d+(?:\.\d+)?)", low)
+    return (len(METHOD_ORDER), tuple((0, float(x), "") if i % 2 else (1, 0.0, x) for i, x in enumerate(parts)))
 
 
 def group_runs(runs: Iterable[Run]) -> dict[tuple[str, str, str], list[Run]]:
