@@ -57,3 +57,11 @@ def assemble_config(args: argparse.Namespace, method: str) -> RunConfig:
     if args.precision is not None:
         data.setdefault("train", {})["precision"] = args.precision
     return load_config(None, overrides=args.overrides, base=data)
+
+
+def announce_finished(runner, out, what: str = "run") -> None:
+    """Check the stored configuration first (a finished run of another configuration is an error,
+    never silently reused), then say when ``out`` is finished and will only be read back."""
+    runner.check_same_config()
+    if runner.status() == "finished":
+        print(f"{out}: finished {what}, skipped (delete it to run again)")

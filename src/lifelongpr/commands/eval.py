@@ -24,15 +24,22 @@ def add_evaluation_arguments(parser) -> None:
 def evaluate_checkpoint(ckpt, args, echo: bool = True) -> dict:
     """Recall@1, Recall@1% and the Recall@N curve of the model in ``ckpt`` on each environment of
     ``args.protocol`` (or ``args.env``), keyed by environment; prints one line per environment."""
+    from ..engine.devices import resolve_device
+    from ..engine.runner import load_trained_model
+
+    model, _ = load_trained_model(ckpt, resolve_device(args.device))
+    return evaluate_model(model, args, echo)
+
+
+def evaluate_model(model, args, echo: bool = True) -> dict:
+    """:func:`evaluate_checkpoint` for a model already loaded (on ``args.device``)."""
     from ..data.protocol import check_protocol_data, load_protocol
     from ..engine.describe import compute_descriptors
     from ..engine.devices import resolve_device, resolve_precision
     from ..engine.evaluate import evaluate_environment
-    from ..engine.runner import load_trained_model
 
     device = resolve_device(args.device)
     precision = resolve_precision(args.precision, device)
-    model, _ = load_trained_model(ckpt, device)
     protocol = load_protocol(args.protocol, args.data_root)
     names = args.env or protocol.names
     envs = [protocol.environment(n) for n in names]

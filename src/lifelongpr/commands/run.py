@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 
-from ._common import add_run_arguments, assemble_config
+from ._common import add_run_arguments, announce_finished, assemble_config
 
 
 def add_arguments(parser) -> None:
@@ -19,9 +19,7 @@ def run(args) -> int:
 
     cfg = assemble_config(args, args.method)
     runner = LifelongRun(cfg, args.out, progress=not args.quiet)
-    runner.check_same_config()  # before saying "skipped": a finished run of another configuration is an error
-    if runner.status() == "finished":
-        print(f"{args.out}: finished run, skipped (delete it to run again)")
+    announce_finished(runner, args.out)
     results = runner.run(resume=True if args.resume else None)
     print((runner.out / "results.md").read_text())
     print(json.dumps({"metrics": results["metrics"], "out": str(runner.out)}))

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 
-from ._common import add_run_arguments, assemble_config
+from ._common import add_run_arguments, announce_finished, assemble_config
 
 
 def add_arguments(parser) -> None:
@@ -17,9 +17,7 @@ def run(args) -> int:
 
     cfg = assemble_config(args, "ft")
     runner = LifelongRun(cfg, args.out, environments=[args.env], progress=not args.quiet)
-    runner.check_same_config()  # a finished training of another configuration is an error, not reused
-    if runner.status() == "finished":
-        print(f"{args.out}: finished training, skipped (delete it to train again)")
+    announce_finished(runner, args.out, "training")
     results = runner.run()
     row = results["stages"][-1]
     print(json.dumps({"environment": args.env, "recall@1": row["recall@1"][args.env],

@@ -7,7 +7,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from .eval import add_evaluation_arguments, evaluate_checkpoint
+from .eval import add_evaluation_arguments, evaluate_model
 
 
 def add_arguments(parser) -> None:
@@ -18,20 +18,21 @@ def add_arguments(parser) -> None:
 
 
 def run(args) -> int:
-    from ..engine.checkpoint import load_checkpoint
-    from ..engine.runner import write_json_atomic
+    from ..engine.devices import resolve_device
+    from ..engine.runner import load_trained_model, write_json_atomic
     from ..errors import CheckpointError
     from ..evaluation.transfer import transfer_summary
 
     rows, matrix, columns = [], [], None
     for ckpt in args.ckpt:
-        trained = load_checkpoint(ckpt).get("environments") or []
+        model, state = load_trained_model(ckpt, resolve_device(args.device))
+        trained = state.get("environments") or []
         if len(trained) != 1:
             raise CheckpointError(f"{ckpt}: trained on {trained}; a transfer row needs a model trained on "
                                   f"exactly one environment (lifelongpr train --env NAME)")
         if not args.quiet:
             print(f"model trained on {trained[0]} ({ckpt}):")
-        report = evaluate_checkpoint(ckpt, args, echo=not args.quiet)
+        report = evaluate_model(model, args, echo=not args.quiet)
         columns = list(report)
         rows.append(trained[0])
         matrix.append([report[c]["recall@1"] for c in columns])
