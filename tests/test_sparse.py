@@ -8,11 +8,13 @@ from lifelongpr.errors import LifelongPRError
 from lifelongpr.models import sparse as sp
 
 BACKENDS = ["torch"]
-try:
-    sp.get_backend("spconv")
-    BACKENDS.append("spconv")
-except LifelongPRError:
-    pass
+for _name in ("spconv", "minkowski"):  # optional backends join every test when installed
+    try:
+        sp.get_backend(_name)
+        BACKENDS.append(_name)
+    except LifelongPRError:
+        pass
+OPTIONAL = [b for b in BACKENDS if b != "torch"]
 
 
 @pytest.fixture(autouse=True)
@@ -114,6 +116,23 @@ def test_strided_kernel3_matches_dense():
     torch.testing.assert_close(y.feats, ref, atol=1e-5, rtol=1e-5)
 
 
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("kernel,dilation", [(3, 2), (5, 1)])
+def test_conv_on_a_downsampled_set_and_dilated_match_dense(backend, kernel, dilation):
+    # a coarse set (tensor stride 2) convolved onto itself, as every block after the first level
+    coarse = random_set(grid=16, density=0.15, seed=7).downsample(2)
+    cin, cout, grid = 2, 3, 8
+    f = torch.randn(len(coarse), cin, dtype=torch.float64, requires_grad=True)
+    w = torch.randn(cout, cin, kernel, kernel, kernel, dtype=torch.float64, requires_grad=True)
+    weight = w.permute(2, 3, 4, 1, 0).reshape(kernel ** 3, cin, cout)
+    y = sp.get_backend(backend).conv(sp.SparseTensor(f, coarse), weight, kernel, dilation=dilation)
+    ref = at_sites(F.conv3d(to_dense(f, coarse, grid), w, padding=dilation * (kernel // 2),
+                            dilation=dilation), coarse)
+    assert y.cset is coarse
+    torch.testing.assert_close(y.feats, ref, atol=1e-5, rtol=1e-5)
+    check_grads(y.feats, ref, [f, w])
+
+
 def test_kernel_maps_are_cached_and_downsampling_shared():
     cset = random_set()
     a = sp.build_kernel_map(cset, cset, 3)
@@ -131,14 +150,15 @@ def box_batch(batch=4, points=1024, seed=0):
     return pts
 
 
-@pytest.mark.skipif(len(BACKENDS) < 2, reason="spconv is not installed")
-def test_backends_agree_on_a_real_batch():
+@pytest.mark.skipif(not OPTIONAL, reason="neither spconv nor MinkowskiEngine is installed")
+@pytest.mark.parametrize("other", OPTIONAL or ["none"])
+def test_backends_agree_on_a_real_batch(other):
     from lifelongpr.models.minkloc3d import MinkLoc3D
 
     clouds = box_batch()
     torch.manual_seed(0)
     a = MinkLoc3D(backend="torch").double()
-    b = MinkLoc3D(backend="spconv").double()
+    b = MinkLoc3D(backend=other).double()
     b.load_state_dict(a.state_dict())
     da, db = a(clouds.double()), b(clouds.double())
     torch.testing.assert_close(da, db, atol=1e-9, rtol=1e-9)

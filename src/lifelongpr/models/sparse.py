@@ -75,6 +75,7 @@ class _Space:
 
     def __init__(self, lo: torch.Tensor, hi: torch.Tensor, batch_size: int) -> None:
         self.origin = lo - _MARGIN  # (3,) int64
+        self.backend_cache: dict = {}  # per-quantisation state of a backend (e.g. a coordinate manager)
         dims = (hi - lo + 2 * _MARGIN + 1).tolist()
         self.dims = [int(d) for d in dims]
         self.batch_size = int(batch_size)
@@ -316,26 +317,58 @@ def _check_extent(offsets: torch.Tensor, scale: int) -> None:
 
 
 def _submanifold_map(cset: CoordinateSet, kernel_size: int, dilation: int) -> KernelMap:
+    """Pairs of a stride-1 convolution of a set onto itself.
+
+    The keys of one (b, x, y) column are consecutive integers in z, so the neighbours of a row in
+    the column at (dx, dy) all lie in one run of the sorted keys: one ``searchsorted`` per column
+    finds the run's start (the lowest z offset), and the next few sorted keys are compared directly.
+    That is K^2 / 2 searches instead of K^3 / 2. Offsets k and K^3-1-k are opposite: only the first
+    half is searched (the centre column's lower half needs no search: those neighbours are the rows
+    just before each row), the other half is the same pairs swapped.
+    """
     offs = kernel_offsets(kernel_size, dilation)
     kv = offs.shape[0]
     centre = kv // 2
     _check_extent(offs, cset.stride)
     per: list = [None] * kv
-    half = list(range(centre))  # offsets k and kv-1-k are opposite: search one, swap for the other
-    if half:
-        deltas = cset.space.delta(offs[half] * cset.stride)
-        q = cset.keys[None, :] + deltas[:, None]
-        pos, hit = _search(cset.keys, q)
-        kk, rows = hit.nonzero(as_tuple=True)
-        ins = pos[kk, rows]
-        counts = torch.bincount(kk, minlength=len(half)).tolist()
-        start = 0
-        for j, k in enumerate(half):
-            e = start + counts[j]
-            o, i = rows[start:e], ins[start:e]
+    if centre:
+        k_side, h = kernel_size, kernel_size // 2
+        step = cset.stride * dilation       # key distance between z-neighbouring offsets
+        span = 2 * h * step                 # key extent of one column of offsets
+        run = 2 * h * dilation + 1          # most rows of one set that fit in that extent
+        keys, m = cset.keys, len(cset)
+        rows = torch.arange(m)
+        # table[k * m + row] = input row of offset k for output ``row`` (-1: none), k < centre
+        table = torch.full((centre * m,), -1, dtype=torch.int64)
+        n_cols = h * k_side + h             # columns before the centre column
+        if n_cols:
+            col = torch.arange(n_cols)
+            lowest = torch.stack([(col // k_side - h) * step, (col % k_side - h) * step,
+                                  torch.full_like(col, -h * step)], 1)
+            start_keys = keys[None, :] + cset.space.delta(lowest)[:, None]       # (n_cols, m)
+            first = torch.searchsorted(keys, start_keys)
+            for j in range(run):
+                pos = first + j
+                found = keys[pos.clamp_(max=m - 1)] - start_keys
+                ok = (pos < m) & (found <= span) & (found % step == 0)
+                c, r = ok.nonzero(as_tuple=True)
+                table[((c * k_side + found[c, r] // step) * m) + r] = pos[c, r]
+        for j in range(1, h * dilation + 1):  # centre column, below: rows r - j of the same column
+            below = keys[j:] - keys[:-j]
+            ok = (below <= h * step) & (below % step == 0)
+            r = rows[j:][ok]
+            table[((n_cols * k_side + h - below[ok] // step) * m) + r] = r - j
+        table = table.view(centre, m)
+        kk, out_rows = (table >= 0).nonzero(as_tuple=True)
+        in_rows = table[kk, out_rows]
+        counts = torch.bincount(kk, minlength=centre).tolist()
+        begin = 0
+        for k in range(centre):
+            e = begin + counts[k]
+            o, i = out_rows[begin:e], in_rows[begin:e]
             per[k] = (i, o)
             per[kv - 1 - k] = (o, i)
-            start = e
+            begin = e
     return _pack(per, kv, centre, len(cset), len(cset))
 
 
@@ -478,6 +511,19 @@ def _plan(km: KernelMap, waste: float = 1.3) -> tuple:
     return result
 
 
+def _padding_to_row0(km: KernelMap, pad_in: torch.Tensor) -> torch.Tensor:
+    """``pad_in`` with its padding rows pointing at row 0 instead of a zero row (cached).
+
+    Where a padding row's product is thrown away anyway (scattered into the dropped extra output
+    row), gathering any real row saves appending a zero row, a copy of the whole feature matrix.
+    """
+    cached = getattr(km, "_row0_cache", None)
+    if cached is None:
+        cached = pad_in.masked_fill(pad_in == km.n_in, 0) if km.n_in else pad_in
+        km._row0_cache = cached
+    return cached
+
+
 def _with_zero_row(x: torch.Tensor) -> torch.Tensor:
     return torch.cat([x, x.new_zeros(1, x.shape[1])], 0)
 
@@ -498,7 +544,8 @@ class _GatherMatmulScatter(torch.autograd.Function):
         cout = weight.shape[2]
         if km.segments:
             pad_in, pad_out, groups = _plan(km)
-            gathered = _with_zero_row(xc).index_select(0, pad_in.to(feats.device))
+            # padding products land in the dropped output row n_out: they may read any input row
+            gathered = xc.index_select(0, _padding_to_row0(km, pad_in).to(feats.device))
             prod = torch.empty(gathered.shape[0], cout, dtype=compute_dtype, device=feats.device)
             for ks, row, width in groups:
                 g = len(ks)
@@ -539,8 +586,10 @@ class _GatherMatmulScatter(torch.autograd.Function):
         if km.segments:
             pad_in, pad_out, groups = _plan(km)
             pad_in, pad_out = pad_in.to(feats.device), pad_out.to(feats.device)
+            # zero gradient rows at the padding keep it out of the weight gradient, so the input
+            # rows there may be any row; the padding's input gradient lands in the dropped row n_in
             g_rows = _with_zero_row(g).index_select(0, pad_out)
-            x_rows = _with_zero_row(xc).index_select(0, pad_in) if need_w else None
+            x_rows = xc.index_select(0, _padding_to_row0(km, pad_in).to(feats.device)) if need_w else None
             gx_rows = torch.empty(g_rows.shape[0], cin, dtype=cd, device=feats.device) if need_x else None
             for ks, row, width in groups:
                 n = len(ks)
@@ -712,5 +761,37 @@ class GeMPooling(nn.Module):
 
     def forward(self, x: SparseTensor) -> torch.Tensor:
         feats = x.feats.float() if x.feats.dtype in (torch.float16, torch.bfloat16) else x.feats
-        powered = x.replace(feats.clamp(min=self.eps).pow(self.p))
+        powered = x.replace(_ClampedPower.apply(feats, self.p.to(feats.dtype), self.eps))
         return global_avg_pool(powered).pow(1.0 / self.p)
+
+
+class _ClampedPower(torch.autograd.Function):
+    """``clamp(x, eps) ** p`` with a learnable scalar ``p``, as ``exp(p * log(x))``.
+
+    Autograd's ``pow`` with a tensor exponent takes a second ``pow`` for the input gradient and a
+    ``log`` for the exponent's; here the forward's log and power are kept and reused, which halves
+    the transcendental work on the largest feature map of MinkLoc3D (M x 256).
+    """
+
+    @staticmethod
+    def forward(ctx, x, p, eps: float):
+        clamped = x.clamp(min=eps)
+        log_x = clamped.log()
+        y = (log_x * p).exp_()
+        ctx.save_for_backward(clamped, p, log_x, y)
+        ctx.eps = eps
+        return y
+
+    @staticmethod
+    def backward(ctx, grad):
+        clamped, p, log_x, y = ctx.saved_tensors
+        gy = grad * y
+        grad_p = None
+        if ctx.needs_input_grad[1]:
+            grad_p = torch.dot(gy.reshape(-1), log_x.reshape(-1)).reshape(p.shape)
+        grad_x = None
+        if ctx.needs_input_grad[0]:
+            # d/dx x^p = p x^(p-1) = p y / x above eps; the clamp passes no gradient at or below it
+            grad_x = gy.mul_(p).div_(clamped).masked_fill_(clamped <= ctx.eps, 0.0)
+        return grad_x, grad_p, None
+        return grad_x, grad_p, None
