@@ -1,9 +1,13 @@
 """MinkLoc3D training / inference speed and peak memory, per sparse backend and precision.
 
     /work/venv/bin/python benchmarks/bench_minkloc3d.py [--batch 8 32] [--backends torch spconv]
-        [--precision fp32 bf16] [--steps 3] [--threads 2] [--uniform]
+        [--precision fp32 bf16] [--steps 3] [--threads 2] [--uniform] [--no-reference]
 
-One JSON line per measurement. Clouds: 4096 points sampled on the surfaces of a ground plane and
+One JSON line per measurement. Backends: ours on every installed sparse backend, and, when
+MinkowskiEngine is installed, ``me-reference``: the network written natively on the engine the way
+the public MinkLoc3D code writes it (``minkloc3d_minkowski.py``, fp32 only; its CPU kernels have no
+bf16), with our weights copied in. Its descriptors equal ours up to the engine's permuted pooling
+rows (``max_abs_diff_vs_torch`` after matching rows). Clouds: 4096 points sampled on the surfaces of a ground plane and
 random boxes in [-1, 1] (like normalised LiDAR submaps), or uniform in the cube with --uniform. All
 configurations run in this one process, interleaved, on the same batches. Training step = forward,
 a batch-hard triplet loss (pairs (0,1), (2,3), ... are positives), backward, Adam step.
@@ -13,7 +17,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import resource
+import sys
 import time
 
 import numpy as np
@@ -21,6 +27,8 @@ import torch
 
 from lifelongpr.models.minkloc3d import MinkLoc3D
 from lifelongpr.models.sparse import available_backends
+
+REFERENCE = "me-reference"
 
 
 def box_clouds(batch: int, points: int, rng: np.random.Generator) -> torch.Tensor:
@@ -89,9 +97,17 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--points", type=int, default=4096)
     ap.add_argument("--uniform", action="store_true")
+    ap.add_argument("--no-reference", action="store_true", help="leave out the native MinkowskiEngine model")
     args = ap.parse_args()
+    # MinkowskiEngine multiplies with OpenBLAS and builds kernel maps with OpenMP, whose thread
+    # pools torch.set_num_threads does not reach: pin every pool before anything starts one
+    pools = {k: str(args.threads) for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")}
+    if any(os.environ.get(k) != v for k, v in pools.items()):
+        os.execve(sys.executable, [sys.executable] + sys.argv, {**os.environ, **pools})
     torch.set_num_threads(args.threads)
     backends = args.backends or available_backends()
+    if not args.no_reference and REFERENCE not in backends and "minkowski" in available_backends():
+        backends = backends + [REFERENCE]
     rng = np.random.default_rng(0)
     for batch in args.batch:
         if args.uniform:
@@ -99,12 +115,32 @@ def main() -> None:
                       for i in range(args.steps + 1)]
         else:
             clouds = [box_clouds(batch, args.points, rng) for _ in range(args.steps + 1)]
-        configs = [(be, pr) for be in backends for pr in args.precision]
+        configs = [(be, pr) for be in backends for pr in args.precision
+                   if not (be == REFERENCE and pr != "fp32")]
         models, opts = {}, {}
         for be, pr in configs:
             torch.manual_seed(0)
-            models[be, pr] = MinkLoc3D(backend=be)
+            if be == REFERENCE:
+                from minkloc3d_minkowski import EngineMinkLoc3D
+
+                ours = MinkLoc3D()  # first, so that it draws the same seeded weights as the others
+                models[be, pr] = EngineMinkLoc3D()
+                models[be, pr].load_from_ours(ours)
+            else:
+                models[be, pr] = MinkLoc3D(backend=be)
             opts[be, pr] = torch.optim.Adam(models[be, pr].parameters(), lr=1e-3)
+        agreement = {}
+        with torch.no_grad():  # same weights, same batch: how close are the descriptors?
+            torch.manual_seed(0)
+            fresh = MinkLoc3D().eval()
+            ref = fresh(clouds[0])
+            for c in configs:
+                if c[1] != "fp32":
+                    continue
+                other = models[c].eval()
+                d = other(clouds[0])
+                match = torch.cdist(ref, d).argmin(1)  # the engine's pooling permutes rows
+                agreement[c] = float((ref - d[match]).abs().max())
         times = {c: [] for c in configs}
         infer = {c: [] for c in configs}
         # interleave: step i of every config before step i+1 (warm-up = step 0)
@@ -127,7 +163,7 @@ def main() -> None:
                     model(clouds[i])
                 if i:
                     infer[c].append(time.perf_counter() - t0)
-        voxels = int(models[configs[0]].voxelize(clouds[0]).feats.shape[0])
+        voxels = int(MinkLoc3D().voxelize(clouds[0]).feats.shape[0])
         for c in configs:
             med = float(np.median(times[c]))
             imed = float(np.median(infer[c]))
@@ -138,6 +174,7 @@ def main() -> None:
                               "train_clouds_per_s": round(batch / med, 2),
                               "infer_clouds_per_s": round(batch / imed, 2),
                               "train_step_s": round(med, 3), "steps": args.steps,
+                              "max_abs_diff_vs_torch": agreement.get(c),
                               "peak_rss_mb": round(peak_rss_mb(), 1)}), flush=True)
 
 

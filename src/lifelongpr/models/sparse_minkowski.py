@@ -1,27 +1,52 @@
 """MinkowskiEngine backend (optional, only when ``import MinkowskiEngine`` works).
 
-Convolutions only: ``MinkowskiConvolution`` / ``MinkowskiConvolutionTranspose`` functionals with our
-(K, in, out) weights. Its global pooling layers are never used (on CPU they return the batch rows
-permuted, REFERENCE.md section 5): pooling stays :class:`lifelongpr.models.sparse.GeMPooling`.
-MinkowskiEngine orders its output coordinates its own way, so each result is re-indexed onto our
-sorted :class:`~lifelongpr.models.sparse.CoordinateSet` by key lookup. Untested here: the engine is
-not installed in this environment.
+Convolutions only, through MinkowskiEngine's convolution autograd functions with our (K, in, out)
+weights. Its global pooling layers are never used (on CPU they return the batch rows permuted,
+REFERENCE.md section 5): pooling stays :class:`lifelongpr.models.sparse.GeMPooling`.
+
+How our sets map onto the engine's:
+
+- one ``CoordinateManager`` per quantisation (on the shared key space), and one coordinate map per
+  :class:`~lifelongpr.models.sparse.CoordinateSet`, inserted by us with the set's own string id, so
+  that a strided convolution writes onto exactly our downsampled set and a transposed one onto our
+  finer set;
+- the engine keeps its own row order (``insert_and_map``'s unique map): features are permuted into
+  it before a convolution and back after it (cached per set);
+- the engine enumerates kernel offsets x fastest, we z fastest: the weight is permuted per call.
+
+MinkowskiEngine 0.5.4 (its last release) imports ``Sequence`` from ``collections``, which Python 3.10
+removed; the alias is restored before the import so that an unpatched install loads.
 """
 
 from __future__ import annotations
 
+import collections
+import collections.abc
+from functools import lru_cache
+
 import torch
 
 from ..errors import LifelongPRError
-from .sparse import SparseBackend, SparseTensor, _search, output_set, register_backend
+from .sparse import CoordinateSet, SparseBackend, SparseTensor, output_set, register_backend
 
-try:  # pragma: no cover - not installed here
+if not hasattr(collections, "Sequence"):  # MinkowskiEngine 0.5.4 on Python >= 3.10
+    collections.Sequence = collections.abc.Sequence  # type: ignore[attr-defined]
+
+try:  # pragma: no cover - not installed in CI
     import MinkowskiEngine as ME
+    from MinkowskiEngineBackend._C import ConvolutionMode
 
     _IMPORT_ERROR: Exception | None = None
 except Exception as exc:
     ME = None
     _IMPORT_ERROR = exc
+
+
+@lru_cache(maxsize=None)
+def engine_offset_order(kernel_size: int) -> torch.Tensor:
+    """Our offset index for each of the engine's: it runs x fastest, we run z fastest."""
+    k = kernel_size
+    return torch.tensor([(a * k + b) * k + c for c in range(k) for b in range(k) for a in range(k)])
 
 
 class MinkowskiBackend(SparseBackend):  # pragma: no cover - needs MinkowskiEngine
@@ -32,36 +57,42 @@ class MinkowskiBackend(SparseBackend):  # pragma: no cover - needs MinkowskiEngi
             raise LifelongPRError(
                 f"sparse backend 'minkowski': MinkowskiEngine is not installed ({_IMPORT_ERROR})")
 
-    def _me_tensor(self, x: SparseTensor):
-        cache = x.cset.backend_cache
-        manager = cache.get("me_manager")
-        if manager is None:
-            manager = ME.CoordinateManager(D=3)
-            cache["me_manager"] = manager
-        return ME.SparseTensor(x.feats, coordinates=x.coords.int(), tensor_stride=x.stride,
-                               coordinate_manager=manager)
+    @staticmethod
+    def _engine_map(cset: CoordinateSet):
+        """(manager, map key, our row of each engine row, engine row of each of our rows)."""
+        cache = cset.backend_cache
+        if "me_key" not in cache:
+            space_cache = cset.space.backend_cache
+            manager = space_cache.get("me_manager")
+            if manager is None:
+                manager = ME.CoordinateManager(D=3)
+                space_cache["me_manager"] = manager
+            key, (unique, _) = manager.insert_and_map(cset.coords.int(), cset.stride,
+                                                      f"lifelongpr-{cset.key}")
+            ours = unique.long()
+            if ours.numel() != len(cset):
+                raise LifelongPRError("minkowski backend: the engine merged coordinates of one set")
+            inverse = torch.empty_like(ours)
+            inverse[ours] = torch.arange(len(ours))
+            cache["me_key"] = (manager, key, ours, inverse)
+        return cache["me_key"]
 
     def conv(self, x, weight, kernel_size, stride=1, dilation=1, transposed=False, out_coords=None):
         dst = output_set(x.cset, stride, transposed, out_coords)
-        st = self._me_tensor(x)
-        cls = ME.MinkowskiConvolutionTranspose if transposed else ME.MinkowskiConvolution
-        module = cls(weight.shape[1], weight.shape[2], kernel_size=kernel_size, stride=stride,
-                     dilation=dilation, bias=False, dimension=3)
-        del module.kernel
-        module.kernel = weight  # a plain tensor attribute: gradients flow to our parameter
-        if transposed:
-            target = ME.SparseTensor(torch.zeros(len(dst), 1, dtype=x.feats.dtype), coordinates=dst.coords.int(),
-                                     tensor_stride=dst.stride, coordinate_manager=st.coordinate_manager)
-            res = module(st, coordinates=target.coordinate_map_key)
-        else:
-            res = module(st)
-        out, out_coords_me = res.F, res.C
-        keys = dst.space.encode(out_coords_me.long())
-        pos, hit = _search(dst.keys, keys)
-        if not bool(hit.all()):
-            raise LifelongPRError("minkowski backend: output coordinates differ from the expected set")
-        feats = torch.zeros(len(dst), out.shape[1], dtype=out.dtype).index_copy(0, pos, out)
-        return SparseTensor(feats, dst)
+        # the engine's CPU kernels have no bf16: under autocast they run in the weight's dtype
+        feats = x.feats.to(weight.dtype)
+        if kernel_size == 1 and stride == 1:
+            return SparseTensor(feats @ weight[0], dst)  # the engine does the same (a matmul)
+        manager, in_key, in_rows, _ = self._engine_map(x.cset)
+        _, out_key, _, out_inverse = self._engine_map(dst)
+        generator = ME.KernelGenerator(kernel_size=kernel_size, stride=stride, dilation=dilation,
+                                       dimension=3)
+        function = (ME.MinkowskiConvolutionTransposeFunction if transposed
+                    else ME.MinkowskiConvolutionFunction)
+        w = weight.index_select(0, engine_offset_order(kernel_size).to(weight.device)).contiguous()
+        out = function.apply(feats.index_select(0, in_rows), w, generator,
+                             ConvolutionMode.DEFAULT, in_key, out_key, manager)
+        return SparseTensor(out.index_select(0, out_inverse), dst)
 
 
 if ME is not None:  # pragma: no cover
