@@ -30,12 +30,12 @@ import numpy as np
 
 from ...errors import ConfigError
 from . import recipes
-from .domains import DOMAINS, DomainSpec, get_domain, get_protocol, get_scale
+from .domains import DOMAINS, DomainSpec, get_domain, get_protocol, get_scale, train_submaps_per_run
 from .raycast import make_caster, trace
 from .sensors import PLATFORMS, SENSORS, Path as RoutePath, rotate
 from .world import GROUND, REFLECTANCE, World, _offset_corners, build_world
 
-FORMAT_VERSION = 2   # 2: storage frames per domain, In-house-like test areas
+FORMAT_VERSION = 3   # 2: storage frames per domain, In-house-like test areas; 3: dense MulRan-like training
 POINTS = 4096
 EPOCH = 1_400_000_000.0  # seconds: the first session's start
 
@@ -92,7 +92,7 @@ def plan_domain(name: str, scale="tiny", seed: int = 0) -> DomainPlan:
             raise ConfigError(f"domain {name}: a ray budget of {cap.rays} is too small")
     dcode = _code(spec.name)
     window = max(c.window for c in spec.captures)
-    n_train, n_test = sizes["train_submaps"], sizes["test_submaps"]
+    n_train, n_test = train_submaps_per_run(spec, sizes), sizes["test_submaps"]
     single = spec.mode == "single-session"
     train_len = n_train * spec.spacing_train + window + 2 * spec.spacing_train
     if single:
@@ -434,7 +434,7 @@ def generate_protocol(name: str, out, scale="small", seed: int = 0, *, caster: s
     plans_total = 0
     for d in domains:
         spec = get_domain(d)
-        runs_train = sizes["train_runs"] * sizes["train_submaps"]
+        runs_train = sizes["train_runs"] * train_submaps_per_run(spec, sizes)
         runs_test = (sizes["single_runs"] * sizes["single_submaps"] if spec.mode == "single-session"
                      else sizes["test_runs"] * sizes["test_submaps"] * max(1, len(spec.test_areas)))
         plans_total += runs_train + runs_test
