@@ -265,3 +265,54 @@ def test_domain_shift_matrix_covers_test_areas_and_single_sessions(data):
     assert result["domains"] == domains and matrix.shape == (2, 2)
     assert np.isfinite(matrix).all() and ((0 <= matrix) & (matrix <= 100)).all()
     assert result["in_domain"] == pytest.approx(np.mean(np.diag(matrix)), abs=0.01)
+
+
+def test_recall_at_1_counts_only_queries_with_a_true_place():
+    from lifelongpr.data.synth.crossdomain import recall_at_1
+
+    db_xy = np.array([[0.0, 0.0], [100.0, 0.0], [200.0, 0.0]])
+    q_xy = np.array([[1.0, 0.0], [101.0, 0.0], [500.0, 0.0]])  # the third has no place within 10 m
+    db = np.eye(3)
+    q = np.array([[1.0, 0, 0], [1.0, 0, 0], [0, 0, 1.0]])  # first right, second wrong
+    assert recall_at_1(db, q, db_xy, q_xy, radius=10.0) == 50.0
+    with pytest.raises(ConfigError, match="no query"):
+        recall_at_1(db, q, db_xy, q_xy + 1000.0, radius=10.0)
+
+
+def test_cross_recipe_recall_rescans_the_same_places():
+    from lifelongpr.data.synth.crossdomain import _session, cross_recipe_recall
+
+    seen = []
+
+    def describe(clouds):
+        assert clouds.dtype == np.float32 and clouds.shape[1:] == (4096, 3)
+        assert 0.2 < np.abs(clouds).max() < 2.0  # MulRan's /1000 undone, as a reader does
+        seen.append(clouds)
+        return clouds.reshape(len(clouds), -1)[:, :64].astype(np.float64)
+
+    out = cross_recipe_recall("oxford-like", ["oxford-like", "dcc-like"], describe, scale="tiny")
+    assert out["world"] == "oxford-like" and out["radius"] == 25.0 and out["queries"] == 8
+    assert set(out["recall"]) == {"oxford-like", "dcc-like"}
+    assert all(0.0 <= v <= 100.0 for v in out["recall"].values())
+    assert len(seen) == 3 and all(len(c) == 8 for c in seen)  # database + one session per recipe
+    assert not np.allclose(seen[1], seen[2])  # another sensor and recipe over the same route
+    # deterministic by seed
+    plan = plan_domain("oxford-like", "tiny", 0)
+    run = [r for r in plan.runs if r.split == "test"][1]
+    spec = synth.DOMAINS["dcc-like"]
+    np.testing.assert_array_equal(_session(plan, run, spec, "auto", 0), seen[2])
+
+
+def test_cross_domain_command(tmp_path, capsys):
+    import json
+
+    from lifelongpr.cli import main
+
+    out = tmp_path / "cross.json"
+    assert main(["cross-domain", "--world", "dcc-like", "--recipes", "dcc-like", "hankou-like",
+                 "--scale", "tiny", "--out", str(out)]) == 0
+    rows = json.loads(out.read_text())["rows"]
+    assert rows[0]["world"] == "dcc-like" and set(rows[0]["recall"]) == {"dcc-like", "hankou-like"}
+    assert "| dcc-like |" in capsys.readouterr().out
+    assert main(["cross-domain", "--world", "nowhere-like", "--scale", "tiny"]) != 0
+    assert "valid domains" in capsys.readouterr().err

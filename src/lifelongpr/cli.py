@@ -23,6 +23,7 @@ COMMANDS = {
     "run": "a lifelong run: train a method over a protocol's environments in order",
     "report": "compare run directories: tables, recall-matrix heatmaps, recall over stages",
     "transfer": "transfer matrix: models trained on one environment each, evaluated on every one",
+    "cross-domain": "domain shift on shared places: one synthetic world scanned with each domain's sensor and recipe",
     "metrics": "mR@1, mIR@1 and F of a recall matrix (JSON file or results.json)",
     "query": "describe a cloud with a trained model and find its nearest places in a map",
     "validation-split": "hold out a validation split of every environment's training runs, as a protocol",

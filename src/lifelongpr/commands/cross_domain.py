@@ -1,0 +1,52 @@
+"""``lifelongpr cross-domain --world oxford-like [--recipes A B ...] [--ckpt model.pt]``: Recall@1
+on one synthetic world's test region, database recorded with the world's own domain, queries
+re-recorded with each domain's sensor and submap recipe over the same places (diagonal: in-domain).
+Without ``--ckpt`` the descriptor is the handcrafted bird's-eye histogram (no training)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("--world", action="append", required=True,
+                        help="a synthetic domain whose test world is scanned (repeat for several rows)")
+    parser.add_argument("--recipes", nargs="+", default=None,
+                        help="domains whose sensor and recipe record the queries (default: the --world ones)")
+    parser.add_argument("--ckpt", default=None, help="a trained model.pt (default: the bird's-eye histogram)")
+    parser.add_argument("--scale", default="small", help="tiny | demo | small | full")
+    parser.add_argument("--seed", type=int, default=0, help="the generator's seed (as for lifelongpr generate)")
+    parser.add_argument("--caster", default="auto", help="auto | embree | numpy")
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--out", default=None, help="also write the rows as JSON to this file")
+
+
+def run(args) -> int:
+    from ..data.synth.crossdomain import bev_describe, cross_recipe_recall, model_describe
+    from ..data.synth.domains import get_domain
+
+    recipes = args.recipes or args.world
+    for name in list(args.world) + list(recipes):
+        get_domain(name)  # unknown names fail here, listing the valid ones
+    describe, descriptor = bev_describe, "bird's-eye histogram"
+    if args.ckpt:
+        from ..engine.devices import resolve_device
+        from ..engine.runner import load_trained_model
+
+        model, _ = load_trained_model(args.ckpt, resolve_device(args.device))
+        describe, descriptor = model_describe(model), args.ckpt
+    rows = [cross_recipe_recall(w, recipes, describe, scale=args.scale, seed=args.seed, caster=args.caster)
+            for w in args.world]
+    print(f"Recall@1 (%), descriptor: {descriptor}; rows: world (database in its own recipe), "
+          "columns: recipe of the queries")
+    print("| world | " + " | ".join(recipes) + " |")
+    for row in rows:
+        print(f"| {row['world']} | " + " | ".join(f"{row['recall'][r]:.1f}" for r in recipes) + " |")
+    result = {"descriptor": descriptor, "scale": args.scale, "seed": args.seed, "rows": rows}
+    if args.out:
+        from ..engine.runner import write_json_atomic
+
+        write_json_atomic(Path(args.out), result)
+    print(json.dumps(result))
+    return 0
