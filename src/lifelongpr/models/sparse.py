@@ -524,6 +524,31 @@ def _padding_to_row0(km: KernelMap, pad_in: torch.Tensor) -> torch.Tensor:
     return cached
 
 
+def _each_row_once(km: KernelMap, side: str) -> torch.Tensor | None:
+    """For a map whose every ``side`` ("in" or "out") row is in exactly one pair: the padded pair
+    row of each of them (cached); else None.
+
+    Kernel-2 stride-2 maps are such maps (each fine voxel lies in one block): the fine side's
+    scatter-add into a zeroed matrix is then a plain gather, which writes each row once and needs no
+    zero fill (the transposed convolution's output, the strided one's input gradient).
+    """
+    cache = getattr(km, "_once_cache", None)
+    if cache is None:
+        cache = km._once_cache = {}
+    if side not in cache:
+        pad_in, pad_out, _ = _plan(km)
+        rows, n = (pad_out, km.n_out) if side == "out" else (pad_in, km.n_in)
+        found = None
+        real = rows < n
+        targets = rows[real]
+        if km.identity is None and targets.numel() == n and n > 0:
+            if bool((torch.bincount(targets, minlength=n) == 1).all()):
+                found = torch.empty(n, dtype=torch.int64)
+                found[targets] = torch.arange(rows.numel())[real]
+        cache[side] = found
+    return cache[side]
+
+
 def _with_zero_row(x: torch.Tensor) -> torch.Tensor:
     return torch.cat([x, x.new_zeros(1, x.shape[1])], 0)
 
@@ -551,9 +576,13 @@ class _GatherMatmulScatter(torch.autograd.Function):
                 g = len(ks)
                 a = gathered[row: row + g * width].view(g, width, -1)
                 torch.bmm(a, wc[ks.to(feats.device)], out=prod[row: row + g * width].view(g, width, cout))
-            out = torch.zeros(km.n_out + 1, cout, dtype=acc_dtype, device=feats.device)
-            out.index_add_(0, pad_out.to(feats.device), prod.to(acc_dtype))
-            out = out[:-1]
+            once = _each_row_once(km, "out")
+            if once is not None:
+                out = prod.index_select(0, once.to(feats.device)).to(acc_dtype)
+            else:
+                out = torch.zeros(km.n_out + 1, cout, dtype=acc_dtype, device=feats.device)
+                out.index_add_(0, pad_out.to(feats.device), prod.to(acc_dtype))
+                out = out[:-1]
             if km.identity is not None:
                 out += (xc @ wc[km.identity]).to(acc_dtype)
         elif km.identity is not None:
@@ -601,9 +630,13 @@ class _GatherMatmulScatter(torch.autograd.Function):
                 if need_x:
                     torch.bmm(gr, wc[ks].transpose(1, 2), out=gx_rows[row: row + n * width].view(n, width, cin))
             if need_x:
-                full = torch.zeros(km.n_in + 1, cin, dtype=acc_dtype, device=feats.device)
-                full.index_add_(0, pad_in, gx_rows.to(acc_dtype))
-                full = full[:-1]
+                once = _each_row_once(km, "in")
+                if once is not None:
+                    full = gx_rows.index_select(0, once.to(feats.device)).to(acc_dtype)
+                else:
+                    full = torch.zeros(km.n_in + 1, cin, dtype=acc_dtype, device=feats.device)
+                    full.index_add_(0, pad_in, gx_rows.to(acc_dtype))
+                    full = full[:-1]
                 grad_x = full if grad_x is None else grad_x + full
         if need_x and grad_x is None:
             grad_x = torch.zeros(km.n_in, cin, dtype=acc_dtype, device=feats.device)
