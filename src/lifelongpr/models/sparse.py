@@ -338,8 +338,8 @@ def _submanifold_map(cset: CoordinateSet, kernel_size: int, dilation: int) -> Ke
         run = 2 * h * dilation + 1          # most rows of one set that fit in that extent
         keys, m = cset.keys, len(cset)
         rows = torch.arange(m)
-        # table[k * m + row] = input row of offset k for output ``row`` (-1: none), k < centre
-        table = torch.full((centre * m,), -1, dtype=torch.int64)
+        # hits as flat (offset k < centre, output row, input row) triplets
+        hit_k, hit_out, hit_in = [], [], []
         n_cols = h * k_side + h             # columns before the centre column
         if n_cols:
             col = torch.arange(n_cols)
@@ -347,20 +347,28 @@ def _submanifold_map(cset: CoordinateSet, kernel_size: int, dilation: int) -> Ke
                                   torch.full_like(col, -h * step)], 1)
             start_keys = keys[None, :] + cset.space.delta(lowest)[:, None]       # (n_cols, m)
             first = torch.searchsorted(keys, start_keys)
+            # keys are sorted: a column with no key in range at its first position has none at all,
+            # so the run is scanned only where the first one hits (a few % of the rows at 0.01 m)
+            gap = keys[first.clamp(max=m - 1)] - start_keys
+            c, r = ((first < m) & (gap <= span)).nonzero(as_tuple=True)
+            first, start_keys = first[c, r], start_keys[c, r]
             for j in range(run):
                 pos = first + j
-                found = keys[pos.clamp_(max=m - 1)] - start_keys
+                found = keys[pos.clamp(max=m - 1)] - start_keys
                 ok = (pos < m) & (found <= span) & (found % step == 0)
-                c, r = ok.nonzero(as_tuple=True)
-                table[((c * k_side + found[c, r] // step) * m) + r] = pos[c, r]
+                hit_k.append(c[ok] * k_side + found[ok] // step)
+                hit_out.append(r[ok])
+                hit_in.append(pos[ok])
         for j in range(1, h * dilation + 1):  # centre column, below: rows r - j of the same column
             below = keys[j:] - keys[:-j]
             ok = (below <= h * step) & (below % step == 0)
             r = rows[j:][ok]
-            table[((n_cols * k_side + h - below[ok] // step) * m) + r] = r - j
-        table = table.view(centre, m)
-        kk, out_rows = (table >= 0).nonzero(as_tuple=True)
-        in_rows = table[kk, out_rows]
+            hit_k.append(n_cols * k_side + h - below[ok] // step)
+            hit_out.append(r)
+            hit_in.append(r - j)
+        kk, out_rows, in_rows = torch.cat(hit_k), torch.cat(hit_out), torch.cat(hit_in)
+        order = torch.argsort(kk * m + out_rows)  # by offset, then output row (keys are unique)
+        kk, out_rows, in_rows = kk[order], out_rows[order], in_rows[order]
         counts = torch.bincount(kk, minlength=centre).tolist()
         begin = 0
         for k in range(centre):
