@@ -8,7 +8,8 @@ grid, so at tensor stride ``s`` every spatial coordinate is a multiple of ``s``.
 Every coordinate set keeps its rows sorted by a 64-bit key ``((b * D0 + x') * D1 + y') * D2 + z'``
 (primed coordinates shifted into a box shared by all sets derived from the same quantisation). The
 key is linear in the coordinates, so the key of ``c + d`` is ``key(c) + key(d)``: a neighbour query
-for a kernel offset is one addition and one ``torch.searchsorted`` on the sorted keys.
+for a kernel offset is one addition and one ``torch.searchsorted`` on the sorted keys (for a
+stride-1 convolution one search serves a whole z-column of offsets: see ``_submanifold_map``).
 
 Convolution semantics (the same as MinkowskiEngine with ``generative=False``):
 
@@ -30,7 +31,8 @@ checkpoint loads in every backend.
 Kernel maps (per offset: input rows, output rows) are built with torch ops only and cached on the
 output coordinate set per (input set, kernel, stride, dilation, transposed). The convolution is a
 custom autograd function: one gather of all input rows, one matmul per offset on slices of that
-buffer, one ``index_add_`` (the centre offset of a stride-1 convolution is a plain dense matmul).
+buffer, one ``index_add_`` (a gather where every output row has exactly one pair; the centre
+offset of a stride-1 convolution is a plain dense matmul).
 Under ``torch.autocast`` (CPU or CUDA) the gathered rows and the weight are cast to the autocast dtype
 (bf16 on CPU) and the products are accumulated in float32.
 """
