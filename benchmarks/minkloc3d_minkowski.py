@@ -11,18 +11,13 @@ so that both run the same network on the same batch.
 
 from __future__ import annotations
 
-import collections
-import collections.abc
-
 import torch
 from torch import nn
 
-if not hasattr(collections, "Sequence"):  # MinkowskiEngine 0.5.4 on Python >= 3.10
-    collections.Sequence = collections.abc.Sequence  # type: ignore[attr-defined]
+# first: it restores the collections.Sequence alias that MinkowskiEngine 0.5.4 imports
+from lifelongpr.models.sparse_minkowski import engine_offset_order
 
 import MinkowskiEngine as ME  # noqa: E402
-
-from lifelongpr.models.sparse_minkowski import engine_offset_order  # noqa: E402
 
 
 class EngineBasicBlock(nn.Module):

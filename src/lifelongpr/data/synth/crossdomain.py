@@ -70,8 +70,9 @@ def recall_at_1(database: np.ndarray, queries: np.ndarray, db_xy: np.ndarray, q_
     has_truth = (dist_xy <= radius).any(1)
     if not has_truth.any():
         raise ConfigError("cross-domain recall: no query has a database place within the radius")
-    d = ((queries[:, None, :] - database[None, :, :]) ** 2).sum(-1)
-    nearest = d.argmin(1)
+    from ...evaluation.neighbours import nearest_neighbours
+
+    nearest = nearest_neighbours(database, queries, 1)[1][:, 0]
     hit = dist_xy[np.arange(len(queries)), nearest] <= radius
     return float(100.0 * hit[has_truth].mean())
 
