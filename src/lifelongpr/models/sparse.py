@@ -559,6 +559,20 @@ def _each_row_once(km: KernelMap, side: str) -> torch.Tensor | None:
     return cache[side]
 
 
+def _sum_into_rows(km: KernelMap, side: str, values: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
+    """Sum the padded pair rows ``values`` into the ``side`` rows of the map ("in" or "out"):
+    a gather where every such row has exactly one pair, else a scatter-add (padding rows land in a
+    dropped extra row)."""
+    once = _each_row_once(km, side)
+    if once is not None:
+        return values.index_select(0, once.to(values.device)).to(dtype)
+    pad_in, pad_out, _ = _plan(km)
+    rows, n = (pad_out, km.n_out) if side == "out" else (pad_in, km.n_in)
+    total = torch.zeros(n + 1, values.shape[1], dtype=dtype, device=values.device)
+    total.index_add_(0, rows.to(values.device), values.to(dtype))
+    return total[:-1]
+
+
 def _with_zero_row(x: torch.Tensor) -> torch.Tensor:
     return torch.cat([x, x.new_zeros(1, x.shape[1])], 0)
 
@@ -586,13 +600,7 @@ class _GatherMatmulScatter(torch.autograd.Function):
                 g = len(ks)
                 a = gathered[row: row + g * width].view(g, width, -1)
                 torch.bmm(a, wc[ks.to(feats.device)], out=prod[row: row + g * width].view(g, width, cout))
-            once = _each_row_once(km, "out")
-            if once is not None:
-                out = prod.index_select(0, once.to(feats.device)).to(acc_dtype)
-            else:
-                out = torch.zeros(km.n_out + 1, cout, dtype=acc_dtype, device=feats.device)
-                out.index_add_(0, pad_out.to(feats.device), prod.to(acc_dtype))
-                out = out[:-1]
+            out = _sum_into_rows(km, "out", prod, acc_dtype)
             if km.identity is not None:
                 out += (xc @ wc[km.identity]).to(acc_dtype)
         elif km.identity is not None:
@@ -640,13 +648,7 @@ class _GatherMatmulScatter(torch.autograd.Function):
                 if need_x:
                     torch.bmm(gr, wc[ks].transpose(1, 2), out=gx_rows[row: row + n * width].view(n, width, cin))
             if need_x:
-                once = _each_row_once(km, "in")
-                if once is not None:
-                    full = gx_rows.index_select(0, once.to(feats.device)).to(acc_dtype)
-                else:
-                    full = torch.zeros(km.n_in + 1, cin, dtype=acc_dtype, device=feats.device)
-                    full.index_add_(0, pad_in, gx_rows.to(acc_dtype))
-                    full = full[:-1]
+                full = _sum_into_rows(km, "in", gx_rows, acc_dtype)
                 grad_x = full if grad_x is None else grad_x + full
         if need_x and grad_x is None:
             grad_x = torch.zeros(km.n_in, cin, dtype=acc_dtype, device=feats.device)
