@@ -139,14 +139,14 @@ def test_kernel_maps_are_cached_and_downsampling_shared():
     assert sp.build_kernel_map(cset, cset, 3) is a
     assert cset.downsample(2) is cset.downsample(2)
     assert cset.downsample(2).parent is cset
-    # every fine voxel lies in one 2x2x2 block: the fine side of those maps is gathered, not
-    # scattered into zeros (the transposed output, the strided input gradient)
+    # every fine voxel lies in one 2x2x2 block: the fine side of those maps is copied row by row,
+    # not added into zeros (the transposed output, the strided input gradient)
     coarse = cset.downsample(2)
     down = sp.build_kernel_map(cset, coarse, 2, stride=2)
     up = sp.build_kernel_map(coarse, cset, 2, stride=2, transposed=True)
-    assert sp._each_row_once(down, "in") is not None and sp._each_row_once(down, "out") is None
-    assert sp._each_row_once(up, "out") is not None and sp._each_row_once(up, "in") is None
-    assert sp._each_row_once(a, "out") is None  # a submanifold map sums over offsets
+    assert sp._covers_each_row_once(down, "in") and not sp._covers_each_row_once(down, "out")
+    assert sp._covers_each_row_once(up, "out") and not sp._covers_each_row_once(up, "in")
+    assert not sp._covers_each_row_once(a, "out")  # a submanifold map sums over offsets
 
 
 def box_batch(batch=4, points=1024, seed=0):

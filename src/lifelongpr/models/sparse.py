@@ -30,9 +30,9 @@ checkpoint loads in every backend.
 
 Kernel maps (per offset: input rows, output rows) are built with torch ops only and cached on the
 output coordinate set per (input set, kernel, stride, dilation, transposed). The convolution is a
-custom autograd function: one gather of all input rows, one matmul per offset on slices of that
-buffer, one ``index_add_`` (a gather where every output row has exactly one pair; the centre
-offset of a stride-1 convolution is a plain dense matmul).
+custom autograd function that runs one offset at a time: gather its input rows, one matmul,
+``index_add_`` into its output rows (``index_copy_`` where every output row has exactly one pair;
+the centre offset of a stride-1 convolution is a plain dense matmul).
 Under ``torch.autocast`` (CPU or CUDA) the gathered rows and the weight are cast to the autocast dtype
 (bf16 on CPU) and the products are accumulated in float32.
 """
@@ -478,110 +478,58 @@ def _compute_dtype(x: torch.Tensor) -> torch.dtype:
     return x.dtype
 
 
-def _plan(km: KernelMap, waste: float = 1.3) -> tuple:
-    """Padded layout of the pairs for batched matmuls (cached on the map).
-
-    Offsets are grouped by pair count (largest first) so that padding each group to its largest
-    offset wastes at most ``waste`` x the real rows. Returns ``(pad_in, pad_out, groups)``: row
-    indices into the input / output with ``n_in`` / ``n_out`` for padding rows (a zero row appended
-    by the caller), and ``groups`` = [(offset indices (G,), first padded row, rows per offset)].
-    """
-    cached = getattr(km, "_plan_cache", None)
-    if cached is not None:
-        return cached
-    segs = sorted(km.segments, key=lambda t: t[2] - t[1], reverse=True)
-    groups, cur = [], []
-    for seg in segs:
-        n = seg[2] - seg[1]
-        if cur:
-            top = cur[0][2] - cur[0][1]
-            total = sum(t[2] - t[1] for t in cur) + n
-            if top * (len(cur) + 1) > waste * total:
-                groups.append(cur)
-                cur = []
-        cur.append(seg)
-    if cur:
-        groups.append(cur)
-    pad_in_parts, pad_out_parts, plan_groups, row = [], [], [], 0
-    for grp in groups:
-        width = grp[0][2] - grp[0][1]
-        for k, s, e in grp:
-            pi = torch.full((width,), km.n_in, dtype=torch.int64)
-            po = torch.full((width,), km.n_out, dtype=torch.int64)
-            pi[: e - s] = km.in_idx[s:e]
-            po[: e - s] = km.out_idx[s:e]
-            pad_in_parts.append(pi)
-            pad_out_parts.append(po)
-        plan_groups.append((torch.tensor([t[0] for t in grp], dtype=torch.int64), row, width))
-        row += width * len(grp)
-    empty = torch.zeros(0, dtype=torch.int64)
-    result = (torch.cat(pad_in_parts) if pad_in_parts else empty,
-              torch.cat(pad_out_parts) if pad_out_parts else empty, plan_groups)
-    km._plan_cache = result
-    return result
+def _pair_rows(km: KernelMap, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+    """The map's input and output rows on ``device`` (cached per device)."""
+    cache = getattr(km, "_device_cache", None)
+    if cache is None:
+        cache = km._device_cache = {}
+    if device not in cache:
+        cache[device] = (km.in_idx.to(device), km.out_idx.to(device))
+    return cache[device]
 
 
-def _padding_to_row0(km: KernelMap, pad_in: torch.Tensor) -> torch.Tensor:
-    """``pad_in`` with its padding rows pointing at row 0 instead of a zero row (cached).
+def _covers_each_row_once(km: KernelMap, side: str) -> bool:
+    """Whether every ``side`` ("in" or "out") row of the map is in exactly one pair (cached).
 
-    Where a padding row's product is thrown away anyway (scattered into the dropped extra output
-    row), gathering any real row saves appending a zero row, a copy of the whole feature matrix.
-    """
-    cached = getattr(km, "_row0_cache", None)
-    if cached is None:
-        cached = pad_in.masked_fill(pad_in == km.n_in, 0) if km.n_in else pad_in
-        km._row0_cache = cached
-    return cached
-
-
-def _each_row_once(km: KernelMap, side: str) -> torch.Tensor | None:
-    """For a map whose every ``side`` ("in" or "out") row is in exactly one pair: the padded pair
-    row of each of them (cached); else None.
-
-    Kernel-2 stride-2 maps are such maps (each fine voxel lies in one block): the fine side's
-    scatter-add into a zeroed matrix is then a plain gather, which writes each row once and needs no
-    zero fill (the transposed convolution's output, the strided one's input gradient).
+    Kernel-2 stride-2 maps are such maps (each fine voxel lies in one block): the fine side's sum
+    over offsets then writes each row once (``index_copy_`` into an uninitialised matrix) instead of
+    adding into a zeroed one (the transposed convolution's output, the strided one's input gradient).
     """
     cache = getattr(km, "_once_cache", None)
     if cache is None:
         cache = km._once_cache = {}
     if side not in cache:
-        pad_in, pad_out, _ = _plan(km)
-        rows, n = (pad_out, km.n_out) if side == "out" else (pad_in, km.n_in)
-        found = None
-        real = rows < n
-        targets = rows[real]
-        if km.identity is None and targets.numel() == n and n > 0:
-            if bool((torch.bincount(targets, minlength=n) == 1).all()):
-                found = torch.empty(n, dtype=torch.int64)
-                found[targets] = torch.arange(rows.numel())[real]
-        cache[side] = found
+        rows, n = (km.out_idx, km.n_out) if side == "out" else (km.in_idx, km.n_in)
+        cache[side] = bool(km.identity is None and n > 0 and rows.numel() == n
+                           and (torch.bincount(rows, minlength=n) == 1).all())
     return cache[side]
 
 
-def _sum_into_rows(km: KernelMap, side: str, values: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
-    """Sum the padded pair rows ``values`` into the ``side`` rows of the map ("in" or "out"):
-    a gather where every such row has exactly one pair, else a scatter-add (padding rows land in a
-    dropped extra row)."""
-    once = _each_row_once(km, side)
-    if once is not None:
-        return values.index_select(0, once.to(values.device)).to(dtype)
-    pad_in, pad_out, _ = _plan(km)
-    rows, n = (pad_out, km.n_out) if side == "out" else (pad_in, km.n_in)
-    total = torch.zeros(n + 1, values.shape[1], dtype=dtype, device=values.device)
-    total.index_add_(0, rows.to(values.device), values.to(dtype))
-    return total[:-1]
+def _start_sum(km: KernelMap, side: str, rows: int, cols: int, dtype, device) -> torch.Tensor:
+    """The matrix the offsets' products are summed into, when no identity offset starts it."""
+    if _covers_each_row_once(km, side):
+        return torch.empty(rows, cols, dtype=dtype, device=device)
+    return torch.zeros(rows, cols, dtype=dtype, device=device)
 
 
-def _with_zero_row(x: torch.Tensor) -> torch.Tensor:
-    return torch.cat([x, x.new_zeros(1, x.shape[1])], 0)
+def _add_rows(total: torch.Tensor, km: KernelMap, side: str, rows: torch.Tensor, values: torch.Tensor) -> None:
+    """``total[rows] += values`` for the rows of one offset (unique within it); a copy where every
+    row of the map has exactly one pair."""
+    values = values if values.dtype == total.dtype else values.to(total.dtype)
+    if _covers_each_row_once(km, side):
+        total.index_copy_(0, rows, values)
+    else:
+        total.index_add_(0, rows, values)
 
 
 class _GatherMatmulScatter(torch.autograd.Function):
     """out = sum_k scatter(out_k, gather(in_k, x) @ W[k]); weight (K, Cin, Cout).
 
-    One gather of all (padded) input rows, one bmm per group of similarly sized offsets, one
-    index_add_ (padding rows land in a dropped extra output row); the identity offset is a dense mm.
+    One offset at a time: gather its input rows, one matmul, ``index_add_`` into the output rows;
+    the identity offset is a dense matmul that starts the sum. Per offset the working set is a few
+    MB; batching all offsets into one padded gather and grouped ``bmm`` streamed hundreds of MB
+    through memory and ran 3x slower here (81k voxels, 64 -> 64 channels, kernel 3: 0.115 s
+    against 0.037 s on 2 threads).
     """
 
     @staticmethod
@@ -591,22 +539,13 @@ class _GatherMatmulScatter(torch.autograd.Function):
         wc = weight.to(compute_dtype)
         out_dtype = feats.dtype if compute_dtype == feats.dtype else acc_dtype
         cout = weight.shape[2]
-        if km.segments:
-            pad_in, pad_out, groups = _plan(km)
-            # padding products land in the dropped output row n_out: they may read any input row
-            gathered = xc.index_select(0, _padding_to_row0(km, pad_in).to(feats.device))
-            prod = torch.empty(gathered.shape[0], cout, dtype=compute_dtype, device=feats.device)
-            for ks, row, width in groups:
-                g = len(ks)
-                a = gathered[row: row + g * width].view(g, width, -1)
-                torch.bmm(a, wc[ks.to(feats.device)], out=prod[row: row + g * width].view(g, width, cout))
-            out = _sum_into_rows(km, "out", prod, acc_dtype)
-            if km.identity is not None:
-                out += (xc @ wc[km.identity]).to(acc_dtype)
-        elif km.identity is not None:
+        if km.identity is not None:
             out = (xc @ wc[km.identity]).to(acc_dtype)
         else:
-            out = torch.zeros(km.n_out, cout, dtype=acc_dtype, device=feats.device)
+            out = _start_sum(km, "out", km.n_out, cout, acc_dtype, feats.device)
+        in_idx, out_idx = _pair_rows(km, feats.device)
+        for k, s, e in km.segments:
+            _add_rows(out, km, "out", out_idx[s:e], xc.index_select(0, in_idx[s:e]) @ wc[k])
         ctx.km = km
         ctx.compute_dtype = compute_dtype
         ctx.save_for_backward(feats, weight)
@@ -622,36 +561,23 @@ class _GatherMatmulScatter(torch.autograd.Function):
         xc = feats.to(cd)
         wc = weight.to(cd)
         need_x, need_w = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
-        cin, cout = weight.shape[1], weight.shape[2]
+        cin = weight.shape[1]
         grad_w = torch.zeros(weight.shape, dtype=acc_dtype, device=weight.device) if need_w else None
         grad_x = None
-        if km.identity is not None:
-            if need_x:
+        if need_x:
+            if km.identity is not None:
                 grad_x = (g @ wc[km.identity].t()).to(acc_dtype)
+            else:
+                grad_x = _start_sum(km, "in", km.n_in, cin, acc_dtype, feats.device)
+        if need_w and km.identity is not None:
+            grad_w[km.identity] = (xc.t() @ g).to(acc_dtype)
+        in_idx, out_idx = _pair_rows(km, feats.device)
+        for k, s, e in km.segments:
+            g_rows = g.index_select(0, out_idx[s:e])
             if need_w:
-                grad_w[km.identity] = (xc.t() @ g).to(acc_dtype)
-        if km.segments:
-            pad_in, pad_out, groups = _plan(km)
-            pad_in, pad_out = pad_in.to(feats.device), pad_out.to(feats.device)
-            # zero gradient rows at the padding keep it out of the weight gradient, so the input
-            # rows there may be any row; the padding's input gradient lands in the dropped row n_in
-            g_rows = _with_zero_row(g).index_select(0, pad_out)
-            x_rows = xc.index_select(0, _padding_to_row0(km, pad_in).to(feats.device)) if need_w else None
-            gx_rows = torch.empty(g_rows.shape[0], cin, dtype=cd, device=feats.device) if need_x else None
-            for ks, row, width in groups:
-                n = len(ks)
-                ks = ks.to(feats.device)
-                gr = g_rows[row: row + n * width].view(n, width, cout)
-                if need_w:
-                    xr = x_rows[row: row + n * width].view(n, width, cin)
-                    grad_w[ks] = torch.bmm(xr.transpose(1, 2), gr).to(acc_dtype)
-                if need_x:
-                    torch.bmm(gr, wc[ks].transpose(1, 2), out=gx_rows[row: row + n * width].view(n, width, cin))
+                grad_w[k] = (xc.index_select(0, in_idx[s:e]).t() @ g_rows).to(acc_dtype)
             if need_x:
-                full = _sum_into_rows(km, "in", gx_rows, acc_dtype)
-                grad_x = full if grad_x is None else grad_x + full
-        if need_x and grad_x is None:
-            grad_x = torch.zeros(km.n_in, cin, dtype=acc_dtype, device=feats.device)
+                _add_rows(grad_x, km, "in", in_idx[s:e], g_rows @ wc[k].t())
         if grad_x is not None:
             grad_x = grad_x.to(feats.dtype)
         if grad_w is not None:
@@ -838,5 +764,4 @@ class _ClampedPower(torch.autograd.Function):
         if ctx.needs_input_grad[0]:
             # d/dx x^p = p x^(p-1) = p y / x above eps; the clamp passes no gradient at or below it
             grad_x = gy.mul_(p).div_(clamped).masked_fill_(clamped <= ctx.eps, 0.0)
-        return grad_x, grad_p, None
         return grad_x, grad_p, None
