@@ -263,6 +263,30 @@ def test_bf16_autocast_close_to_fp32():
     assert f.grad.dtype == torch.float32 and conv.weight.grad is not None
 
 
+def test_bf16_row_padding_keeps_gradients_and_sizes_recur():
+    # under bf16 each offset's rows are padded to a bucket size (oneDNN compiles a kernel per shape):
+    # the padding must stay out of the output and of both gradients
+    assert [sp._bucket(n) for n in (5, 16, 17, 100, 1000, 1024, 1025)] == [5, 16, 18, 104, 1024, 1024, 1152]
+    assert all(sp._bucket_floor(n) <= n <= sp._bucket(n) <= n * 1.125 + 1 for n in range(1, 5000))
+    cset = random_set(grid=16, density=0.4, seed=3)
+    km = sp.build_kernel_map(cset, cset, 3)
+    assert any(sp._bucket(e - s) > e - s for _, s, e in km.segments)  # padding really happens
+    assert sp._bucket_floor(len(cset)) < len(cset)                     # and the dense head / tail split
+    f32 = torch.randn(len(cset), 8).bfloat16().float()
+    w32 = (torch.randn(27, 8, 16) * 0.2).bfloat16().float()
+    grads = {}
+    for dtype in (torch.float32, torch.bfloat16):
+        f = f32.clone().requires_grad_()
+        w = w32.clone().requires_grad_()
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=dtype == torch.bfloat16):
+            y = sp.gather_matmul_scatter(f, w, km)
+        (y * torch.linspace(-1, 1, y.numel()).view_as(y)).sum().backward()
+        grads[dtype] = (y.detach(), f.grad, w.grad)
+    for a, b in zip(grads[torch.float32], grads[torch.bfloat16]):
+        scale = float(a.abs().max())
+        assert float((a - b).abs().max()) < 0.02 * scale
+
+
 def test_adding_tensors_of_different_sets_fails():
     a, b = random_set(seed=1), random_set(seed=2)
     with pytest.raises(LifelongPRError):

@@ -488,6 +488,85 @@ def _pair_rows(km: KernelMap, device: torch.device) -> tuple[torch.Tensor, torch
     return cache[device]
 
 
+# oneDNN, which runs torch's bf16 / fp16 matmuls on CPU, compiles a kernel for every new matrix
+# shape: 1-3 ms for each new row count, and every batch of clouds brings new pair counts (a bf16
+# MinkLoc3D step at B=8 spent 0.6 s of its 1.0 s compiling). Rounding row counts up to eight sizes per
+# power of two makes the shapes recur from batch to batch at the price of at most 1/8 more rows.
+def _pads_rows(dtype: torch.dtype, device: torch.device) -> bool:
+    return device.type == "cpu" and dtype in (torch.bfloat16, torch.float16)
+
+
+def _bucket(n: int) -> int:
+    """``n`` rounded up to one of eight sizes per power of two."""
+    if n <= 16:
+        return n
+    q = 1 << (n.bit_length() - 4)
+    return -(-n // q) * q
+
+
+def _bucket_floor(n: int) -> int:
+    """The largest of those sizes that is at most ``n``."""
+    if n <= 16:
+        return n
+    q = 1 << (n.bit_length() - 4)
+    return n // q * q
+
+
+def _padded_pairs(km: KernelMap, device: torch.device) -> list:
+    """Per offset ``(k, n, in_rows, out_rows)``: its ``n`` pairs' rows padded to ``_bucket(n)`` with
+    row 0 (cached per device). Products of padding rows are dropped (forward, input gradient) or
+    multiplied by zeroed gradient rows (weight gradient)."""
+    cache = getattr(km, "_padded_cache", None)
+    if cache is None:
+        cache = km._padded_cache = {}
+    if device not in cache:
+        in_idx, out_idx = _pair_rows(km, device)
+        padded = []
+        for k, s, e in km.segments:
+            n = e - s
+            pad = _bucket(n) - n
+            i, o = in_idx[s:e], out_idx[s:e]
+            if pad:
+                zeros = torch.zeros(pad, dtype=i.dtype, device=device)
+                i, o = torch.cat([i, zeros]), torch.cat([o, zeros])
+            padded.append((k, n, i, o))
+        cache[device] = padded
+    return cache[device]
+
+
+def _offset_rows(km: KernelMap, device: torch.device, pad: bool) -> list:
+    """``(k, n, in_rows, out_rows)`` per offset, padded to bucket sizes when ``pad``."""
+    if pad:
+        return _padded_pairs(km, device)
+    in_idx, out_idx = _pair_rows(km, device)
+    return [(k, e - s, in_idx[s:e], out_idx[s:e]) for k, s, e in km.segments]
+
+
+def _dense_mm(a: torch.Tensor, w: torch.Tensor, acc_dtype: torch.dtype, pad: bool) -> torch.Tensor:
+    """``a @ w`` in ``acc_dtype``; with ``pad`` as a bucket-sized head and a padded tail (see above)."""
+    n = a.shape[0]
+    head = _bucket_floor(n) if pad else n
+    if head == n:
+        return (a @ w).to(acc_dtype)
+    out = torch.empty(n, w.shape[1], dtype=acc_dtype, device=a.device)
+    out[:head] = a[:head] @ w
+    tail = torch.cat([a[head:], a.new_zeros(_bucket(n - head) - (n - head), a.shape[1])])
+    out[head:] = (tail @ w)[: n - head]
+    return out
+
+
+def _dense_tmm(a: torch.Tensor, g: torch.Tensor, acc_dtype: torch.dtype, pad: bool) -> torch.Tensor:
+    """``a.t() @ g`` in ``acc_dtype``, the rows (the contracted dimension) split as in _dense_mm."""
+    n = a.shape[0]
+    head = _bucket_floor(n) if pad else n
+    if head == n:
+        return (a.t() @ g).to(acc_dtype)
+    extra = _bucket(n - head) - (n - head)
+    tail_a = torch.cat([a[head:], a.new_zeros(extra, a.shape[1])])
+    tail_g = torch.cat([g[head:], g.new_zeros(extra, g.shape[1])])
+    return (a[:head].t() @ g[:head]).to(acc_dtype) + (tail_a.t() @ tail_g).to(acc_dtype)
+
+
 def _covers_each_row_once(km: KernelMap, side: str) -> bool:
     """Whether every ``side`` ("in" or "out") row of the map is in exactly one pair (cached).
 
@@ -538,14 +617,13 @@ class _GatherMatmulScatter(torch.autograd.Function):
         xc = feats.to(compute_dtype)
         wc = weight.to(compute_dtype)
         out_dtype = feats.dtype if compute_dtype == feats.dtype else acc_dtype
-        cout = weight.shape[2]
+        pad = _pads_rows(compute_dtype, feats.device)
         if km.identity is not None:
-            out = (xc @ wc[km.identity]).to(acc_dtype)
+            out = _dense_mm(xc, wc[km.identity], acc_dtype, pad)
         else:
-            out = _start_sum(km, "out", km.n_out, cout, acc_dtype, feats.device)
-        in_idx, out_idx = _pair_rows(km, feats.device)
-        for k, s, e in km.segments:
-            _add_rows(out, km, "out", out_idx[s:e], xc.index_select(0, in_idx[s:e]) @ wc[k])
+            out = _start_sum(km, "out", km.n_out, weight.shape[2], acc_dtype, feats.device)
+        for k, n, i, o in _offset_rows(km, feats.device, pad):
+            _add_rows(out, km, "out", o[:n], (xc.index_select(0, i) @ wc[k])[:n])
         ctx.km = km
         ctx.compute_dtype = compute_dtype
         ctx.save_for_backward(feats, weight)
@@ -561,23 +639,23 @@ class _GatherMatmulScatter(torch.autograd.Function):
         xc = feats.to(cd)
         wc = weight.to(cd)
         need_x, need_w = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
-        cin = weight.shape[1]
+        pad = _pads_rows(cd, feats.device)
         grad_w = torch.zeros(weight.shape, dtype=acc_dtype, device=weight.device) if need_w else None
         grad_x = None
         if need_x:
             if km.identity is not None:
-                grad_x = (g @ wc[km.identity].t()).to(acc_dtype)
+                grad_x = _dense_mm(g, wc[km.identity].t(), acc_dtype, pad)
             else:
-                grad_x = _start_sum(km, "in", km.n_in, cin, acc_dtype, feats.device)
+                grad_x = _start_sum(km, "in", km.n_in, weight.shape[1], acc_dtype, feats.device)
         if need_w and km.identity is not None:
-            grad_w[km.identity] = (xc.t() @ g).to(acc_dtype)
-        in_idx, out_idx = _pair_rows(km, feats.device)
-        for k, s, e in km.segments:
-            g_rows = g.index_select(0, out_idx[s:e])
+            grad_w[km.identity] = _dense_tmm(xc, g, acc_dtype, pad)
+        for k, n, i, o in _offset_rows(km, feats.device, pad):
+            g_rows = g.index_select(0, o)
             if need_w:
-                grad_w[k] = (xc.index_select(0, in_idx[s:e]).t() @ g_rows).to(acc_dtype)
+                g_rows[n:] = 0  # padding rows stay out of the weight gradient
+                grad_w[k] = (xc.index_select(0, i).t() @ g_rows).to(acc_dtype)
             if need_x:
-                _add_rows(grad_x, km, "in", in_idx[s:e], g_rows @ wc[k].t())
+                _add_rows(grad_x, km, "in", i[:n], (g_rows @ wc[k].t())[:n])
         if grad_x is not None:
             grad_x = grad_x.to(feats.dtype)
         if grad_w is not None:
