@@ -1,4 +1,4 @@
-# `lifelongpr demo`: synth-seq1 end to end on MinkLoc3D, about 15 minutes on 2 CPU cores (the dense
+# `lifelongpr demo`: synth-seq1 end to end on MinkLoc3D, about 14 minutes on 2 CPU cores (the dense
 # MulRan-like training runs are most of it).
 # The base model (first stage) trains longer, as the paper starts from a backbone trained on Oxford.
 protocol: synth-seq1

@@ -17,7 +17,7 @@ from ...errors import ConfigError
 SCALES: dict[str, dict[str, int]] = {
     "tiny": dict(train_runs=2, train_submaps=8, test_runs=2, test_submaps=8,
                  single_runs=1, single_submaps=40, single_laps=2),
-    # `lifelongpr demo`: the four synth-seq1 domains trained three times over in about 15 minutes.
+    # `lifelongpr demo`: the four synth-seq1 domains trained three times over in about 14 minutes.
     # Three laps per single-session run: two thirds of its scans are revisit queries, so the
     # MulRan-like recalls are not left to a few dozen queries
     "demo": dict(train_runs=2, train_submaps=75, test_runs=3, test_submaps=50,
