@@ -11,6 +11,10 @@ rows (``max_abs_diff_vs_torch`` after matching rows). Clouds: 4096 points sample
 random boxes in [-1, 1] (like normalised LiDAR submaps), or uniform in the cube with --uniform. All
 configurations run in this one process, interleaved, on the same batches. Training step = forward,
 a batch-hard triplet loss (pairs (0,1), (2,3), ... are positives), backward, Adam step.
+
+bf16 on CPU: oneDNN compiles a matmul kernel for every new shape, and configurations that share the
+batches share the shapes, so a later bf16 configuration reuses kernels that the first one paid for.
+For a bf16 figure of one backend run it alone (``--backends torch --precision bf16 --steps 10``).
 """
 
 from __future__ import annotations
