@@ -19,6 +19,10 @@ offset order as :func:`lifelongpr.models.sparse.kernel_offsets` (x-major, ``pair
 ``pair[1]`` output rows) and fills only the offsets before the centre; offset ``K-1-k`` is the swap
 of offset ``k`` and the centre is the identity. Strided and transposed maps come from the torch code
 (the kernel-2 stride-2 map is a direct computation there). Weights stay (K, in, out).
+
+Speed: the arithmetic is the torch backend's, and spconv's hash maps cost more than the torch
+backend's column searches (conv0 of a batch of 32: 0.25 s against 0.07 s), so this backend trains
+MinkLoc3D at about 0.7x the torch backend and 1.4-1.5x MinkowskiEngine (README, Performance).
 """
 
 from __future__ import annotations
