@@ -496,19 +496,20 @@ def _pads_rows(dtype: torch.dtype, device: torch.device) -> bool:
     return device.type == "cpu" and dtype in (torch.bfloat16, torch.float16)
 
 
+def _bucket_step(n: int) -> int:
+    """Spacing of the sizes in ``n``'s power of two (eight per power; every size up to 16)."""
+    return 1 if n <= 16 else 1 << (n.bit_length() - 4)
+
+
 def _bucket(n: int) -> int:
     """``n`` rounded up to one of eight sizes per power of two."""
-    if n <= 16:
-        return n
-    q = 1 << (n.bit_length() - 4)
+    q = _bucket_step(n)
     return -(-n // q) * q
 
 
 def _bucket_floor(n: int) -> int:
     """The largest of those sizes that is at most ``n``."""
-    if n <= 16:
-        return n
-    q = 1 << (n.bit_length() - 4)
+    q = _bucket_step(n)
     return n // q * q
 
 
@@ -542,6 +543,12 @@ def _offset_rows(km: KernelMap, device: torch.device, pad: bool) -> list:
     return [(k, e - s, in_idx[s:e], out_idx[s:e]) for k, s, e in km.segments]
 
 
+def _padded_tail(x: torch.Tensor, head: int) -> torch.Tensor:
+    """The rows of ``x`` after ``head``, with zero rows appended up to a bucket size."""
+    tail = x.shape[0] - head
+    return torch.cat([x[head:], x.new_zeros(_bucket(tail) - tail, x.shape[1])])
+
+
 def _dense_mm(a: torch.Tensor, w: torch.Tensor, acc_dtype: torch.dtype, pad: bool) -> torch.Tensor:
     """``a @ w`` in ``acc_dtype``; with ``pad`` as a bucket-sized head and a padded tail (see above)."""
     n = a.shape[0]
@@ -550,8 +557,7 @@ def _dense_mm(a: torch.Tensor, w: torch.Tensor, acc_dtype: torch.dtype, pad: boo
         return (a @ w).to(acc_dtype)
     out = torch.empty(n, w.shape[1], dtype=acc_dtype, device=a.device)
     out[:head] = a[:head] @ w
-    tail = torch.cat([a[head:], a.new_zeros(_bucket(n - head) - (n - head), a.shape[1])])
-    out[head:] = (tail @ w)[: n - head]
+    out[head:] = (_padded_tail(a, head) @ w)[: n - head]
     return out
 
 
@@ -561,10 +567,8 @@ def _dense_tmm(a: torch.Tensor, g: torch.Tensor, acc_dtype: torch.dtype, pad: bo
     head = _bucket_floor(n) if pad else n
     if head == n:
         return (a.t() @ g).to(acc_dtype)
-    extra = _bucket(n - head) - (n - head)
-    tail_a = torch.cat([a[head:], a.new_zeros(extra, a.shape[1])])
-    tail_g = torch.cat([g[head:], g.new_zeros(extra, g.shape[1])])
-    return (a[:head].t() @ g[:head]).to(acc_dtype) + (tail_a.t() @ tail_g).to(acc_dtype)
+    tail = _padded_tail(a, head).t() @ _padded_tail(g, head)
+    return (a[:head].t() @ g[:head]).to(acc_dtype) + tail.to(acc_dtype)
 
 
 def _covers_each_row_once(km: KernelMap, side: str) -> bool:
