@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
-# Domain shift on shared places (README "Domain shift on shared places"): every synthetic world's
-# test region, queries re-recorded with every domain's sensor and recipe; first with the bird's-eye
-# histogram, then with the MinkLoc3D models of experiments/domain_shift.sh (run that first).
+# Domain shift on shared places (docs/results.md, "Domain shift on shared places"): every
+# synthetic world's test region, queries re-recorded with every domain's sensor and recipe;
+# first with the bird's-eye histogram, then with the MinkLoc3D models of
+# experiments/domain_shift.sh (run that first).
 #   bash experiments/cross_domain.sh [OUT] [MODELS]
 set -euo pipefail
 out=${1:-results/cross_domain}
