@@ -214,14 +214,36 @@ class _FakeFaiss:
             return np.take_along_axis(d2, order, 1).astype(np.float32), order.astype(np.int64)
 
 
-def test_faiss_backend_is_used_and_ties_are_reordered(monkeypatch):
+def test_faiss_backend_only_when_asked_and_ties_are_reordered(monkeypatch):
     from lifelongpr.evaluation import neighbours
 
     db = np.array([[0.0], [1.0], [0.0], [1.0], [0.0]])
     q = np.array([[0.0], [0.6]])
     monkeypatch.setattr(neighbours, "_faiss_module", lambda: _FakeFaiss)
-    dist, idx = nearest_neighbours(db, q, 5)
+    dist, idx = nearest_neighbours(db, q, 5, backend="faiss")
     np.testing.assert_array_equal(idx, [[0, 2, 4, 1, 3], [1, 3, 0, 2, 4]])
     np.testing.assert_allclose(dist, [[0, 0, 0, 1, 1], [0.4, 0.4, 0.6, 0.6, 0.6]], atol=1e-6)
-    monkeypatch.setattr(neighbours, "_faiss_module", lambda: None)  # not installed: torch
-    assert nearest_neighbours(db, q, 2, backend="faiss")[1].tolist() == [[0, 2], [1, 3]]
+    monkeypatch.setattr(neighbours, "_faiss_module", lambda: None)  # asked for, not installed
+    with pytest.raises(LifelongPRError, match="faiss is not installed"):
+        nearest_neighbours(db, q, 2, backend="faiss")
+
+
+def test_evaluation_search_is_exact_whatever_is_installed(monkeypatch):
+    """faiss installed (or standing in for it) changes nothing unless asked for: the default search
+    is the float64 one, whose distances keep digits that float32 loses."""
+    from lifelongpr.evaluation import neighbours
+    from lifelongpr.evaluation.retrieval import multisession_recall
+
+    def refuse():
+        raise AssertionError("faiss consulted without being asked for")
+
+    monkeypatch.setattr(neighbours, "_faiss_module", refuse)
+    db = np.array([[1.0], [1.0 + 1e-5]])
+    dist, idx = nearest_neighbours(db, np.array([[1.0 + 1e-5]]), 2)
+    # a distance of 1e-5 next to values near 1: float32's |q|^2 + |x|^2 - 2 q.x loses it
+    assert idx.tolist() == [[1, 0]] and dist[0, 1] == pytest.approx(1e-5, rel=1e-4)
+    rng = np.random.default_rng(0)
+    places = rng.normal(size=(6, 4))
+    runs = [places, places + 1e-3]  # two runs over the same six places
+    truth = [[{1: [k]} for k in range(6)], [{0: [k]} for k in range(6)]]
+    assert multisession_recall(runs, runs, truth)["recall@1"] == 100.0

@@ -236,6 +236,9 @@ class TrainConfig:
     precision: typing.Literal["fp32", "bf16", "auto"] = "fp32"
     batches_per_epoch: int = 0  # 0: one pass over the environment's places
     eval_batch_size: int = 32
+    # DataLoader processes reading training clouds (0: read in the training process). Augmentation
+    # and collation stay in the training process, so results do not depend on this number.
+    num_workers: int = 0
     augment: AugmentConfig = field(default_factory=AugmentConfig)
 
 
@@ -269,7 +272,10 @@ class RunConfig:
 
     name: str = ""  # a label for reports (ablation variants); empty: the method's name
     seed: int = 0
-    device: str = "cpu"
+    device: str = "auto"  # auto: cuda when a GPU is present, else cpu
+    # CUDA only (CPU is always deterministic): torch's deterministic kernels instead of atomic
+    # scatter-adds, so a seed gives the same run twice; false trades that for speed
+    deterministic: bool = True
     threads: int = 0  # 0: leave torch's default
     protocol: str = ""
     data_root: str = ""

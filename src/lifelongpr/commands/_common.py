@@ -20,9 +20,16 @@ def add_run_arguments(parser: argparse.ArgumentParser, method: bool = True) -> N
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                         help="override any setting, e.g. --set train.epochs=5 (repeatable)")
     parser.add_argument("--seed", type=int, default=None)
-    parser.add_argument("--device", default=None, help="cpu | cuda (default cpu)")
+    add_device_argument(parser, default=None)
     parser.add_argument("--precision", default=None, choices=["fp32", "bf16", "auto"])
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
+
+
+def add_device_argument(parser: argparse.ArgumentParser, default: str | None = "auto") -> None:
+    """``--device``, the same for every command that runs a model."""
+    from ..engine.devices import DEVICE_HELP
+
+    parser.add_argument("--device", default=default, help=DEVICE_HELP)
 
 
 def assemble_config(args: argparse.Namespace, method: str) -> RunConfig:

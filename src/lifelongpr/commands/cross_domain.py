@@ -8,6 +8,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from ._common import add_device_argument
+
 
 def add_arguments(parser) -> None:
     parser.add_argument("--world", action="append", required=True,
@@ -18,7 +20,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--scale", default="small", help="tiny | demo | small | full")
     parser.add_argument("--seed", type=int, default=0, help="the generator's seed (as for lifelongpr generate)")
     parser.add_argument("--caster", default="auto", help="auto | embree | numpy")
-    parser.add_argument("--device", default="cpu")
+    add_device_argument(parser)
     parser.add_argument("--out", default=None, help="also write the rows as JSON to this file")
 
 

@@ -13,12 +13,14 @@ import argparse
 import time
 from pathlib import Path
 
+from ._common import add_device_argument
+
 
 def add_arguments(parser) -> None:
     parser.add_argument("--out", default="lifelongpr-demo", help="output folder (default ./lifelongpr-demo)")
     parser.add_argument("--config", default=None, help="demo settings YAML (default: the shipped demo.yaml)")
     parser.add_argument("--methods", default=None, help="comma-separated methods (default from the config)")
-    parser.add_argument("--device", default="cpu")
+    add_device_argument(parser)
     parser.add_argument("--quiet", action="store_true")
 
 

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 
+from ._common import add_device_argument
+
 
 def add_arguments(parser) -> None:
     parser.add_argument("--ckpt", required=True, help="a model.pt (or stage_N.pt) of a run directory")
@@ -15,9 +17,11 @@ def add_evaluation_arguments(parser) -> None:
     parser.add_argument("--data-root", default=None)
     parser.add_argument("--env", action="append", default=None,
                         help="environment to evaluate (repeatable; default: all)")
-    parser.add_argument("--device", default="cpu")
+    add_device_argument(parser)
     parser.add_argument("--precision", default="fp32", choices=["fp32", "bf16", "auto"])
     parser.add_argument("--batch-size", type=int, default=32)
+    parser.add_argument("--search", default="torch", choices=["torch", "faiss"],
+                        help="nearest-neighbour search: exact float64 torch (default) or faiss float32")
     parser.add_argument("--quiet", action="store_true")
 
 
@@ -52,7 +56,7 @@ def evaluate_model(model, args, echo: bool = True) -> dict:
 
     report = {}
     for env in envs:
-        result = evaluate_environment(describe, env)
+        result = evaluate_environment(describe, env, search=args.search)
         curves = [s["recall@N"] for s in result["sets"].values() if "recall@N" in s]
         report[env.name] = {
             "recall@1": result["recall@1"],

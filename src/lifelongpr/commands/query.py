@@ -5,6 +5,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from ._common import add_device_argument
+
 
 def add_arguments(parser) -> None:
     parser.add_argument("--ckpt", required=True, help="a run's model.pt")
@@ -15,7 +17,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--save-index", default=None, help="write the map's descriptors to this .npz")
     parser.add_argument("--cloud", action="append", default=[], help="cloud file to recognise (repeatable)")
     parser.add_argument("-k", type=int, default=5, help="number of places to return")
-    parser.add_argument("--device", default="cpu")
+    add_device_argument(parser)
 
 
 def run(args) -> int:

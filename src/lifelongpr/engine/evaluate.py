@@ -10,13 +10,14 @@ from ..data.protocol import EnvironmentSpec
 
 
 def evaluate_environment(describe: Callable[[list[str], str], np.ndarray],
-                         env: EnvironmentSpec) -> dict:
+                         env: EnvironmentSpec, search: str = "torch") -> dict:
     """Recall of one environment: the mean over its evaluation sets.
 
     ``describe(paths, label)`` returns the descriptors of the clouds at ``paths``. Multi-session sets
     use the PointNetVLAD protocol, single-session sets the MulRan one (REFERENCE.md §1).
     Returns ``recall@1``, ``recall@1%`` (None for single-session-only environments) and the per-set
-    results under ``sets``.
+    results under ``sets``. ``search`` picks the multi-session nearest-neighbour backend (exact
+    ``torch`` unless ``faiss`` is asked for; single-session search is always exact).
     """
     from ..data.benchmark import load_evaluation_sets
     from ..evaluation import multisession_recall, singlesession_recall
@@ -27,7 +28,7 @@ def evaluate_environment(describe: Callable[[list[str], str], np.ndarray],
         if spec.mode == "multi-session":
             database = [describe(run.paths, f"{spec.name} db{i}") for i, run in enumerate(sets.database)]
             queries = [describe(run.paths, f"{spec.name} q{i}") for i, run in enumerate(sets.queries)]
-            result = multisession_recall(database, queries, sets.true_neighbours)
+            result = multisession_recall(database, queries, sets.true_neighbours, search=search)
         else:
             run = sets.database[0]
             embeddings = describe(run.paths, spec.name)

@@ -22,14 +22,14 @@ from ..config import RunConfig, merge_dicts, to_dict
 from ..data.protocol import Protocol, check_protocol_data, load_protocol
 from ..errors import CheckpointError, ConfigError
 from .checkpoint import load_checkpoint, save_checkpoint
-from .devices import resolve_device, resolve_precision
+from .devices import resolve_device, resolve_precision, set_deterministic
 from .trainer import Trainer, derive_seed
 
 RESULTS_FILE = "results.json"
 CHECKPOINT_FILE = "checkpoint.pt"
 MODEL_FILE = "model.pt"
-# Keys that may differ between a run and its resumption without changing its results.
-RESUME_FREE_KEYS = {"device", "threads"}
+# Keys (dotted) that may differ between a run and its resumption without changing its results.
+RESUME_FREE_KEYS = {"device", "threads", "train.num_workers"}
 
 
 def method_names() -> list[str]:
@@ -66,7 +66,7 @@ def _diff_keys(a, b, prefix="") -> list[str]:
     if isinstance(a, dict) and isinstance(b, dict):
         keys = []
         for key in sorted(set(a) | set(b)):
-            if not prefix and key in RESUME_FREE_KEYS:
+            if f"{prefix}{key}" in RESUME_FREE_KEYS:
                 continue
             keys += _diff_keys(a.get(key), b.get(key), f"{prefix}{key}.")
         return keys
@@ -156,6 +156,7 @@ class LifelongRun:
                            "protocol": self.protocol.to_dict()})
         if self.cfg.threads > 0:
             torch.set_num_threads(self.cfg.threads)
+        set_deterministic(self.device, self.cfg.deterministic)
         state = load_checkpoint(self.out / CHECKPOINT_FILE) if status == "unfinished" else None
         return self._run(state)
 

@@ -19,7 +19,7 @@ from tqdm import tqdm
 
 from ..config import TrainConfig
 from ..strategies.base import Phase, StageContext, Strategy
-from .devices import autocast
+from .devices import autocast, loader_settings
 
 
 def derive_seed(*parts: int) -> int:
@@ -48,6 +48,24 @@ def build_optimizer(params: list[torch.nn.Parameter], phase: Phase) -> torch.opt
         return torch.optim.SGD(params, lr=phase.lr, momentum=phase.momentum,
                                weight_decay=phase.weight_decay)
     raise ValueError(f"phase {phase.name}: unknown optimiser {phase.optimizer!r}")
+
+
+class EpochBatches(torch.utils.data.Sampler):
+    """The batch sampler a phase's DataLoader reads: this epoch's batches of pair keys, swapped in
+    at every epoch, so persistent workers (and their decoded clouds) serve the whole phase.
+
+    The batches are drawn once and held: the DataLoader may call ``iter`` more than once per epoch,
+    and :class:`PairBatchSampler` moves to its next epoch at every ``iter``.
+    """
+
+    def __init__(self) -> None:
+        self.batches: list = []
+
+    def __iter__(self):
+        return iter(self.batches)
+
+    def __len__(self) -> int:
+        return len(self.batches)
 
 
 class Trainer:
@@ -100,6 +118,16 @@ class Trainer:
 
         training_set = TrainingSet(sources, cache=self.cloud_cache)
         strategy.before_phase(ctx, phase, training_set)
+        epoch_batches = EpochBatches()
+        loader = None
+        if self.cfg.num_workers > 0:
+            # workers only read clouds; transforms and collation stay here (seeded, in order). The
+            # loader's own generator seeds the workers, so the global RNG draws what it draws
+            # without workers
+            loader = torch.utils.data.DataLoader(training_set, batch_sampler=epoch_batches,
+                                                 collate_fn=list, generator=torch.Generator(),
+                                                 **loader_settings(ctx.device, self.cfg.num_workers))
+        pin = ctx.device.type == "cuda"
         for epoch in range(start_epoch, phase.epochs):
             epoch_seed = derive_seed(self.seed, ctx.stage, phase_index, epoch)
             torch.manual_seed(epoch_seed)
@@ -112,10 +140,16 @@ class Trainer:
             totals: dict[str, float] = {}
             count = 0
             started = time.perf_counter()
-            batches = tqdm(sampler, desc=f"stage {ctx.stage} {ctx.env} {phase.name} "
+            epoch_batches.batches = list(sampler)
+            items = loader if loader is not None else ([training_set[k] for k in pairs]
+                                                       for pairs in epoch_batches.batches)
+            batches = tqdm(items, total=len(epoch_batches), desc=f"stage {ctx.stage} {ctx.env} {phase.name} "
                            f"epoch {epoch + 1}/{phase.epochs}", leave=False, disable=not self.progress)
-            for pairs in batches:
-                batch = training_set.batch(pairs).to(ctx.device)
+            for pair_items in batches:
+                batch = training_set.collate(pair_items)
+                if pin:
+                    batch.clouds = batch.clouds.pin_memory()
+                batch = batch.to(ctx.device, non_blocking=pin)
                 strategy.before_batch(ctx, phase, epoch)
                 optimizer.zero_grad(set_to_none=True)
                 with autocast(ctx.precision, ctx.device):

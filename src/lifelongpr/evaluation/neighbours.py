@@ -5,10 +5,12 @@ The default backend is a blockwise torch brute force: squared distances are form
 by ``block * len(database)``), the ``k`` smallest are selected, and ties are broken by the lower
 database index, so the result never depends on thread count or sort implementation.
 
-faiss (``IndexFlatL2``, also exact) is used when it is installed and ``backend`` is ``"auto"``
-or ``"faiss"``. faiss works in float32 and does not promise an order among tied distances; the
-rows it returns are re-sorted stably by (distance, index), which fixes the order of ties inside
-the returned ``k`` but not which of several tied candidates at the k-th place is kept.
+This backend is the default whatever is installed, so a recall never changes with an optional
+package. faiss (``IndexFlatL2``) is used only when asked for with ``backend="faiss"``: it works in
+float32, so near-ties can swap against the float64 order, and it does not promise an order among
+tied distances; the rows it returns are re-sorted stably by (distance, index), which fixes the
+order of ties inside the returned ``k`` but not which of several tied candidates at the k-th place
+is kept.
 """
 
 from __future__ import annotations
@@ -18,7 +20,7 @@ import torch
 
 from ..errors import DataError
 
-BACKENDS = ("auto", "torch", "faiss")
+BACKENDS = ("torch", "faiss")
 
 # at most this many float64 distances per block (2**24 * 8 bytes = 128 MiB)
 _BLOCK_ELEMENTS = 1 << 24
@@ -104,15 +106,15 @@ def _faiss_knn(faiss, database: np.ndarray, queries: np.ndarray, k: int) -> tupl
     return np.sqrt(np.take_along_axis(d2, by_dist, axis=1)), np.take_along_axis(idx, by_dist, axis=1)
 
 
-def nearest_neighbours(database, queries, k: int, backend: str = "auto") -> tuple[np.ndarray, np.ndarray]:
+def nearest_neighbours(database, queries, k: int, backend: str = "torch") -> tuple[np.ndarray, np.ndarray]:
     """Exact Euclidean k-nearest neighbours of every query row among the database rows.
 
     Args:
         database: (n, d) array.
         queries: (m, d) array.
         k: number of neighbours; clamped to ``n``.
-        backend: ``"auto"`` (faiss when installed, else torch), ``"torch"`` or ``"faiss"``
-            (falls back to torch when faiss is not installed).
+        backend: ``"torch"`` (exact, float64; the default) or ``"faiss"`` (float32, only when
+            asked for; an error when faiss is not installed).
 
     Returns:
         ``(distances, indices)``: (m, min(k, n)) float64 Euclidean distances in ascending order
@@ -132,8 +134,10 @@ def nearest_neighbours(database, queries, k: int, backend: str = "auto") -> tupl
     k = int(min(k, len(db)))
     if len(qs) == 0:
         return np.zeros((0, k), dtype=np.float64), np.zeros((0, k), dtype=np.int64)
-    if backend != "torch":
+    if backend == "faiss":
         faiss = _faiss_module()
-        if faiss is not None:
-            return _faiss_knn(faiss, db, qs, k)
+        if faiss is None:
+            raise DataError("nearest_neighbours: backend 'faiss' asked for but faiss is not installed "
+                            "(pip install faiss-cpu)")
+        return _faiss_knn(faiss, db, qs, k)
     return _torch_knn(db, qs, k)

@@ -85,9 +85,10 @@ def _true_indices(entry, j: int, q: int, i: int, n_db: int) -> np.ndarray | None
     return idx
 
 
-def _first_hits(db: np.ndarray, queries: np.ndarray, truths: list[np.ndarray], k: int) -> np.ndarray:
+def _first_hits(db: np.ndarray, queries: np.ndarray, truths: list[np.ndarray], k: int,
+                search: str) -> np.ndarray:
     """0-based rank of the first true neighbour among the k nearest, or k when there is none."""
-    _, indices = nearest_neighbours(db, queries, k)
+    _, indices = nearest_neighbours(db, queries, k, backend=search)
     n_db, k_eff = len(db), indices.shape[1]
     first = np.full(len(queries), k, dtype=np.int64)
     chunk = max(1, (1 << 24) // n_db)  # bound the (rows, n_db) truth mask
@@ -102,7 +103,8 @@ def _first_hits(db: np.ndarray, queries: np.ndarray, truths: list[np.ndarray], k
     return first
 
 
-def multisession_recall(database_embeddings, query_embeddings, true_neighbours) -> dict:
+def multisession_recall(database_embeddings, query_embeddings, true_neighbours,
+                        search: str = "torch") -> dict:
     """Recall@1, Recall@1% and Recall@N (N = 1..25) of the PointNetVLAD multi-session protocol.
 
     Args:
@@ -111,6 +113,8 @@ def multisession_recall(database_embeddings, query_embeddings, true_neighbours) 
         true_neighbours: ``true_neighbours[j][k]`` is a dict mapping a database run ``i`` to the
             array of database indices in run ``i`` that are true matches of query ``k`` of run ``j``
             (a missing key means none).
+        search: the nearest-neighbour backend (:func:`nearest_neighbours`): exact ``"torch"``
+            unless ``"faiss"`` is asked for.
 
     Returns:
         ``{"recall@1", "recall@1%", "recall@N" (list of 25 floats), "pairs", "queries"}``, recalls
@@ -156,7 +160,8 @@ def multisession_recall(database_embeddings, query_embeddings, true_neighbours) 
                 blocks.append(qs[rows])
         if not counts:
             continue
-        first = _first_hits(db, np.concatenate(blocks), truths, max(NUM_NEIGHBOURS, one_pc))
+        first = _first_hits(db, np.concatenate(blocks), truths, max(NUM_NEIGHBOURS, one_pc),
+                            search)
         for pair_first in np.split(first, np.cumsum(counts)[:-1]):
             n_eval = len(pair_first)
             total_queries += n_eval

@@ -40,17 +40,12 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from ..engine.devices import autocast_dtype, no_autocast
 from .base import Backbone
 from .netvlad import NetVLAD
 
 # Rows of the (rows, 1024) block of the fused STN layer computed at once (32 MiB in float32).
 _BLOCK_ROWS = 8192
-
-
-def _autocast_dtype() -> torch.dtype | None:
-    if torch.is_autocast_enabled("cpu"):
-        return torch.get_autocast_dtype("cpu")
-    return None
 
 
 class _MatmulMax(torch.autograd.Function):
@@ -59,8 +54,8 @@ class _MatmulMax(torch.autograd.Function):
     @staticmethod
     def forward(ctx, x: torch.Tensor, weight: torch.Tensor):  # noqa: D401 - autograd signature
         b, n, cin = x.shape
-        dtype = _autocast_dtype()
-        with torch.autocast("cpu", enabled=False):
+        dtype = autocast_dtype(x.device)
+        with no_autocast(x.device):
             xc = x if dtype is None else x.to(dtype)
             w = weight if dtype is None else weight.to(dtype)
             per = max(1, _BLOCK_ROWS // n)

@@ -10,12 +10,10 @@ from __future__ import annotations
 
 import torch
 
+from ..engine.devices import no_autocast
+
 # Pairwise-distance blocks are capped at this many entries (128 MiB in float32) to bound memory.
 _MAX_BLOCK = 1 << 25
-
-
-def _no_autocast():
-    return torch.autocast(device_type="cpu", enabled=False)
 
 
 @torch.no_grad()
@@ -29,7 +27,7 @@ def farthest_point_sample(xyz: torch.Tensor, m: int, start: int = 0) -> torch.Te
     b, n, _ = xyz.shape
     if not 0 < m <= n:
         raise ValueError(f"farthest_point_sample: cannot sample {m} of {n} points")
-    with _no_autocast():
+    with no_autocast(xyz.device):
         pts = xyz.float()
         idx = torch.empty(b, m, dtype=torch.long, device=xyz.device)
         min_d2 = torch.full((b, n), float("inf"), device=xyz.device)
@@ -63,7 +61,7 @@ def knn(query: torch.Tensor, ref: torch.Tensor, k: int) -> tuple[torch.Tensor, t
     n = ref.shape[1]
     if not 0 < k <= n:
         raise ValueError(f"knn: cannot take {k} neighbours among {n} points")
-    with _no_autocast():
+    with no_autocast(query.device):
         q, r = query.float(), ref.float()
         per = max(1, _MAX_BLOCK // max(1, m * n))
         idx_parts = []

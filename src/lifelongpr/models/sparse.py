@@ -46,6 +46,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
+from ..engine.devices import autocast_dtype
 from ..errors import LifelongPRError
 
 __all__ = [
@@ -55,6 +56,7 @@ __all__ = [
     "quantize",
     "kernel_offsets",
     "get_backend",
+    "backend_for_device",
     "available_backends",
     "register_backend",
     "SparseBackend",
@@ -89,15 +91,22 @@ class _Space:
         d1, d2 = self.dims[1], self.dims[2]
         self._mult = torch.tensor([d1 * d2, d2, 1], dtype=torch.int64)
         self._batch_mult = self.dims[0] * d1 * d2
+        self._on_device: dict = {}
+
+    def _constants(self, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+        """(origin, multipliers) on ``device``, copied there once (not on every encode)."""
+        if device not in self._on_device:
+            self._on_device[device] = (self.origin.to(device), self._mult.to(device))
+        return self._on_device[device]
 
     def encode(self, coords: torch.Tensor) -> torch.Tensor:
         """(M, 4) int64 -> (M,) int64 keys, ordered like (b, x, y, z) lexicographically."""
-        shifted = coords[:, 1:] - self.origin.to(coords.device)
-        return coords[:, 0] * self._batch_mult + (shifted * self._mult.to(coords.device)).sum(1)
+        origin, mult = self._constants(coords.device)
+        return coords[:, 0] * self._batch_mult + ((coords[:, 1:] - origin) * mult).sum(1)
 
     def delta(self, offsets: torch.Tensor) -> torch.Tensor:
         """(K, 3) spatial offsets -> (K,) key differences."""
-        return (offsets * self._mult.to(offsets.device)).sum(1)
+        return (offsets * self._constants(offsets.device)[1]).sum(1)
 
     def decode(self, keys: torch.Tensor) -> torch.Tensor:
         d0, d1, d2 = self.dims
@@ -107,7 +116,7 @@ class _Space:
         rest = rest // d1
         x = rest % d0
         b = rest // d0
-        origin = self.origin.to(keys.device)
+        origin = self._constants(keys.device)[0]
         return torch.stack([b, x + origin[0], y + origin[1], z + origin[2]], 1)
 
 
@@ -277,12 +286,12 @@ class KernelMap:
     def pairs(self, k: int) -> tuple[torch.Tensor, torch.Tensor]:
         """Input and output rows of offset ``k`` (for tests and other backends)."""
         if k == self.identity:
-            r = torch.arange(self.n_out)
+            r = torch.arange(self.n_out, device=self.in_idx.device)
             return r, r
         for kk, s, e in self.segments:
             if kk == k:
                 return self.in_idx[s:e], self.out_idx[s:e]
-        empty = torch.zeros(0, dtype=torch.int64)
+        empty = torch.zeros(0, dtype=torch.int64, device=self.in_idx.device)
         return empty, empty
 
 
@@ -294,7 +303,8 @@ def _search(sorted_keys: torch.Tensor, queries: torch.Tensor) -> tuple[torch.Ten
     return pos, hit
 
 
-def _pack(per_offset: list, kv: int, identity: int | None, n_in: int, n_out: int) -> KernelMap:
+def _pack(per_offset: list, kv: int, identity: int | None, n_in: int, n_out: int,
+          device: torch.device) -> KernelMap:
     ins, outs, segments, start = [], [], [], 0
     for k in range(kv):
         pair = per_offset[k]
@@ -307,7 +317,7 @@ def _pack(per_offset: list, kv: int, identity: int | None, n_in: int, n_out: int
         outs.append(o)
         segments.append((k, start, start + i.numel()))
         start += i.numel()
-    empty = torch.zeros(0, dtype=torch.int64)
+    empty = torch.zeros(0, dtype=torch.int64, device=device)
     return KernelMap(torch.cat(ins) if ins else empty, torch.cat(outs) if outs else empty,
                      segments, identity, n_in, n_out)
 
@@ -331,6 +341,7 @@ def _submanifold_map(cset: CoordinateSet, kernel_size: int, dilation: int) -> Ke
     offs = kernel_offsets(kernel_size, dilation)
     kv = offs.shape[0]
     centre = kv // 2
+    device = cset.keys.device
     _check_extent(offs, cset.stride)
     per: list = [None] * kv
     if centre:
@@ -339,12 +350,12 @@ def _submanifold_map(cset: CoordinateSet, kernel_size: int, dilation: int) -> Ke
         span = 2 * h * step                 # key extent of one column of offsets
         run = 2 * h * dilation + 1          # most rows of one set that fit in that extent
         keys, m = cset.keys, len(cset)
-        rows = torch.arange(m)
+        rows = torch.arange(m, device=device)
         # hits as flat (offset k < centre, output row, input row) triplets
         hit_k, hit_out, hit_in = [], [], []
         n_cols = h * k_side + h             # columns before the centre column
         if n_cols:
-            col = torch.arange(n_cols)
+            col = torch.arange(n_cols, device=device)
             lowest = torch.stack([(col // k_side - h) * step, (col % k_side - h) * step,
                                   torch.full_like(col, -h * step)], 1)
             start_keys = keys[None, :] + cset.space.delta(lowest)[:, None]       # (n_cols, m)
@@ -379,12 +390,12 @@ def _submanifold_map(cset: CoordinateSet, kernel_size: int, dilation: int) -> Ke
             per[k] = (i, o)
             per[kv - 1 - k] = (o, i)
             begin = e
-    return _pack(per, kv, centre, len(cset), len(cset))
+    return _pack(per, kv, centre, len(cset), len(cset), device)
 
 
 def _strided_map(src: CoordinateSet, dst: CoordinateSet, kernel_size: int, stride: int,
                  dilation: int) -> KernelMap:
-    offs = kernel_offsets(kernel_size, dilation)
+    offs = kernel_offsets(kernel_size, dilation).to(src.keys.device)
     kv = offs.shape[0]
     per: list = [None] * kv
     if kernel_size == stride and dilation == 1 and dst is src.children.get(stride):
@@ -400,20 +411,20 @@ def _strided_map(src: CoordinateSet, dst: CoordinateSet, kernel_size: int, strid
             i = order[start:e]
             per[k] = (i, inverse[i])
             start = e
-        return _pack(per, kv, None, len(src), len(dst))
+        return _pack(per, kv, None, len(src), len(dst), src.keys.device)
     _check_extent(offs, src.stride)
     deltas = src.space.delta(offs * src.stride)
     pos, hit = _search(src.keys, dst.keys[None, :] + deltas[:, None])
     for k in range(kv):
         rows = hit[k].nonzero(as_tuple=True)[0]
         per[k] = (pos[k, rows], rows)
-    return _pack(per, kv, None, len(src), len(dst))
+    return _pack(per, kv, None, len(src), len(dst), src.keys.device)
 
 
 def _transposed_map(src: CoordinateSet, dst: CoordinateSet, kernel_size: int, stride: int,
                     dilation: int) -> KernelMap:
     """``src`` the coarse set, ``dst`` the known fine set."""
-    offs = kernel_offsets(kernel_size, dilation)
+    offs = kernel_offsets(kernel_size, dilation).to(dst.keys.device)
     kv = offs.shape[0]
     fwd = src.maps.get((dst.key, kernel_size, stride, dilation, False))
     if fwd is not None:  # the reverse of the strided map dst -> src (cached on src, the coarse set)
@@ -425,7 +436,7 @@ def _transposed_map(src: CoordinateSet, dst: CoordinateSet, kernel_size: int, st
     for k in range(kv):
         rows = hit[k].nonzero(as_tuple=True)[0]
         per[k] = (pos[k, rows], rows)
-    return _pack(per, kv, None, len(src), len(dst))
+    return _pack(per, kv, None, len(src), len(dst), dst.keys.device)
 
 
 def output_set(cset: CoordinateSet, stride: int, transposed: bool,
@@ -472,10 +483,7 @@ def build_kernel_map(src: CoordinateSet, dst: CoordinateSet, kernel_size: int, s
 
 
 def _compute_dtype(x: torch.Tensor) -> torch.dtype:
-    dev = x.device.type
-    if dev in ("cpu", "cuda") and torch.is_autocast_enabled(dev):
-        return torch.get_autocast_dtype(dev)
-    return x.dtype
+    return autocast_dtype(x.device) or x.dtype
 
 
 def _pair_rows(km: KernelMap, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
@@ -698,7 +706,34 @@ class TorchBackend(SparseBackend):
         return SparseTensor(gather_matmul_scatter(x.feats, weight, km), dst)
 
 
-_BACKENDS: dict[str, object] = {"torch": TorchBackend}
+class AutoBackend(SparseBackend):
+    """``auto``: the backend is picked per convolution from the device of its features.
+
+    On CUDA, spconv when it is installed (its CUDA wheels build the submanifold kernel maps on the
+    GPU; ``pip install spconv-cu120`` or the wheel matching the CUDA of your torch), else the torch
+    backend; on CPU always the torch backend, which trains MinkLoc3D faster than spconv's CPU
+    wheel there (README, Performance). Weights are the same in every backend, so a model trained on
+    a GPU with spconv loads and runs on a CPU-only machine.
+    """
+
+    name = "auto"
+
+    def conv(self, x, weight, kernel_size, stride=1, dilation=1, transposed=False, out_coords=None):
+        backend = backend_for_device(x.feats.device)
+        return backend.conv(x, weight, kernel_size, stride, dilation, transposed, out_coords)
+
+
+def backend_for_device(device: torch.device) -> SparseBackend:
+    """What ``auto`` runs on ``device``: spconv on CUDA when installed, else torch."""
+    if device.type == "cuda":
+        try:
+            return get_backend("spconv")
+        except (LifelongPRError, ImportError):
+            pass
+    return get_backend("torch")
+
+
+_BACKENDS: dict[str, object] = {"torch": TorchBackend, "auto": AutoBackend}
 _INSTANCES: dict[str, SparseBackend] = {}
 
 
@@ -708,7 +743,8 @@ def register_backend(name: str, factory) -> None:
 
 
 def get_backend(name: str = "torch") -> SparseBackend:
-    """``"torch"`` (default, no dependency), ``"spconv"`` or ``"minkowski"`` (when installed)."""
+    """``"torch"`` (default, no dependency), ``"spconv"`` or ``"minkowski"`` (when installed), or
+    ``"auto"`` (see :class:`AutoBackend`)."""
     if isinstance(name, SparseBackend):
         return name
     if name not in _INSTANCES:
@@ -718,7 +754,8 @@ def get_backend(name: str = "torch") -> SparseBackend:
             from . import sparse_minkowski  # noqa: F401
         if name not in _BACKENDS:
             raise LifelongPRError(
-                f"sparse backend: unknown name {name!r}; expected one of 'torch', 'spconv', 'minkowski'")
+                f"sparse backend: unknown name {name!r}; expected one of 'auto', 'torch', 'spconv', "
+                "'minkowski'")
         _INSTANCES[name] = _BACKENDS[name]()
     return _INSTANCES[name]
 

@@ -1,7 +1,9 @@
 """spconv 2.3.8 backend (optional): spconv's C++ hash builds the submanifold kernel maps.
 
-``pip install spconv==2.3.8`` (CPU wheel). On a CPU-only torch spconv has three defects
-(REFERENCE.md section 5); this backend applies and checks a fix for each:
+``pip install spconv==2.3.8`` (CPU wheel); on a GPU the CUDA wheel matching torch's CUDA, e.g.
+``pip install spconv-cu120==2.3.8`` (the maps are then built on the GPU, and ``backend: auto``
+picks this backend there). On a CPU-only torch spconv has three defects (REFERENCE.md section 5);
+this backend applies and checks a fix for each:
 
 1. Backward reaches for CUDA: ``spconv.pytorch.ops.indice_conv_backward`` calls
    ``get_current_stream()`` (``torch.cuda.current_stream()``) unconditionally on its Python path, so
@@ -83,15 +85,21 @@ def submanifold_map(cset, kernel_size: int, dilation: int = 1) -> KernelMap:
                                             [(k // 2) * dilation] * 3, [dilation] * 3, [0] * 3, True, False)
     kv = k ** 3
     centre = kv // 2
-    counts = counts.tolist()
+    counts = [int(c) for c in counts.tolist()]
+    # the CPU wheel fills only the offsets before the centre; where the pairs after it are filled
+    # too (they are the swaps of the first half's, so their counts match) they are taken as given
+    mirrored = not any(counts[centre + 1:])
     per: list = [None] * kv
-    for off in range(centre):
-        n = int(counts[off])
+    for off in range(kv):
+        if off == centre or (mirrored and off > centre):
+            continue
+        n = counts[off]
         i = pair[0, off, :n].to(torch.int64)
         o = pair[1, off, :n].to(torch.int64)
         per[off] = (i, o)
-        per[kv - 1 - off] = (o, i)
-    return _pack(per, kv, centre, len(cset), len(cset))
+        if mirrored:
+            per[kv - 1 - off] = (o, i)
+    return _pack(per, kv, centre, len(cset), len(cset), cset.keys.device)
 
 
 class SpconvBackend(SparseBackend):
@@ -106,8 +114,7 @@ class SpconvBackend(SparseBackend):
 
     def conv(self, x, weight, kernel_size, stride=1, dilation=1, transposed=False, out_coords=None):
         dst = output_set(x.cset, stride, transposed, out_coords)
-        if (not transposed and stride == 1 and dst is x.cset and kernel_size % 2 == 1 and kernel_size > 1
-                and x.feats.device.type == "cpu"):
+        if not transposed and stride == 1 and dst is x.cset and kernel_size % 2 == 1 and kernel_size > 1:
             key = ("spconv", x.cset.key, kernel_size, dilation)
             km = dst.maps.get(key)
             if km is None:
