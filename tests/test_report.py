@@ -1,4 +1,6 @@
-"""Run reports from fake results.json files: table (mean ± std over seeds), CSV, figures, CLI."""
+"""Run reports from fake results.json files: table (mean ± std [interval] over seeds), CSV, figures, CLI.
+
+The statistics (summary.json, paired tests, bad input) are in tests/test_report_statistics.py."""
 
 import csv
 import json
@@ -58,12 +60,15 @@ def test_load_runs_recurses_one_level(run_root):
 def test_table_mean_std_for_two_seeds(run_root):
     table = comparison_table(load_runs([run_root]))
     lines = table.strip().splitlines()
-    assert lines[0] == "| protocol | backbone | method | mIR@1 | mR@1 | F |"
+    assert lines[0] == "| protocol | backbone | method | n | mIR@1 | mR@1 | F |"
     ft_row = next(line for line in lines if "| ft |" in line)
     mr = [RecallMatrix(ENVS, MATRICES[("ft", s)]).mR1() for s in (0, 1)]
-    expected = f"{np.mean(mr):.2f} ± {np.std(mr, ddof=1):.2f} (2 seeds)"
+    # two seeds: the t quantile with 1 degree of freedom is 12.706, the interval mean ± t * |a - b| / 2
+    half = 12.7062047 * abs(mr[0] - mr[1]) / 2
+    expected = (f"{np.mean(mr):.2f} ± {np.std(mr, ddof=1):.2f} "
+                f"[{np.mean(mr) - half:.2f}, {np.mean(mr) + half:.2f}]")
     assert expected in ft_row
-    assert "(2 seeds)" in ft_row and ft_row.count("±") == 3
+    assert "| 2 |" in ft_row and ft_row.count("±") == 3
     ours = next(line for line in lines if "| lifelongpr |" in line)
     assert "±" not in ours
     assert f"{RecallMatrix(ENVS, MATRICES[('lifelongpr', 0)]).forgetting():.2f}" in ours
@@ -77,9 +82,13 @@ def test_write_report_files(run_root, tmp_path):
                  "recall_over_stages_synth-seq1_minkloc3d.png"):
         assert (out / name).is_file() and (out / name).stat().st_size > 0, name
     assert (out / "comparison.md").read_text() == table
+    assert json.loads((out / "summary.json").read_text())["groups"][0]["method"] == "ft"
     rows = list(csv.DictReader((out / "comparison.csv").open()))
     ft = next(r for r in rows if r["method"] == "ft")
-    assert ft["seeds"] == "2" and "(2 seeds)" in ft["mR@1"]
+    assert ft["seeds"] == "2" and "±" in ft["mR@1"] and "[" in ft["mR@1"]
+    assert float(ft["mR@1_ci95_low"]) < float(ft["mR@1_mean"]) < float(ft["mR@1_ci95_high"])
+    ours = next(r for r in rows if r["method"] == "lifelongpr")
+    assert ours["mR@1_std"] == "" and ours["mR@1_ci95_low"] == ""
     assert float(ft["mR@1_mean"]) == pytest.approx(np.mean([(60 + 65 + 85) / 3, (62 + 63 + 87) / 3]))
     assert (out / "heatmaps_synth-seq1_minkloc3d.png").read_bytes()[:4] == b"\x89PNG"
 
@@ -108,7 +117,8 @@ def test_report_command(run_root, tmp_path, capsys):
     out = tmp_path / "cli_report"
     assert main(["report", str(run_root / "ft_s0"), str(run_root / "ft_s1"), "--out", str(out)]) == 0
     printed = capsys.readouterr().out
-    assert "(2 seeds)" in printed and (out / "comparison.csv").is_file()
+    assert "| 2 |" in printed and "±" in printed and (out / "comparison.csv").is_file()
+    assert (out / "summary.json").is_file()
     assert main(["report", str(tmp_path / "absent"), "--out", str(out)]) == 2
     assert "absent" in capsys.readouterr().err
 

@@ -1,4 +1,5 @@
-"""``lifelongpr report RUN_DIR... --out DIR``: comparison tables and plots over finished runs."""
+"""``lifelongpr report RUN_DIR... --out DIR``: comparison tables with intervals and paired tests,
+summary.json and plots over finished runs."""
 
 from __future__ import annotations
 
@@ -12,7 +13,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("run_dirs", nargs="+", metavar="RUN_DIR",
                         help="run folder holding results.json, or a folder of such run folders")
     parser.add_argument("--out", required=True, metavar="DIR",
-                        help="folder for comparison.md/.csv and the PNG figures (created if needed)")
+                        help="folder for comparison.md/.csv, summary.json and the PNG figures (created if needed)")
     parser.add_argument("--forgetting", choices=("paper", "published"), default="paper",
                         help="F column by the paper's formula (default) or as the public metric code")
 

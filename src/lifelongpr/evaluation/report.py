@@ -7,8 +7,17 @@ A run directory holds a ``results.json`` (written by the lifelong runner) with a
 recomputed from the recall matrix (:class:`RecallMatrix`), so every row of a table uses one
 definition; ``F`` follows the paper's formula unless ``forgetting="published"`` is asked for.
 
-Runs are grouped by (protocol, backbone, method); a group with several runs (seeds) shows
-``mean ± std (n seeds)`` with the sample standard deviation (ddof = 1), a single run its value.
+Runs are grouped by what they are, as their ``results.json`` records it: (protocol, backbone,
+label), the label being the run's name (``label``, written by the runner; the method when absent).
+A group with several runs (seeds) shows ``mean ± std [95% interval]``: the sample standard
+deviation (ddof = 1) and the Student-t interval of the mean; a single run shows its value. Every
+two labels of one (protocol, backbone) are compared seed by seed (paired t-test over the seeds both
+ran, :mod:`.statistics`). ``summary.json`` holds all of these numbers; the file format is in
+docs/metrics.md.
+
+A run that has not finished (a run folder with no ``results.json`` yet, or one whose ``status`` is
+not ``finished``) is skipped with a warning naming it; two runs of one group with the same seed are
+an error naming both folders, since one of them would silently count twice.
 
 matplotlib is imported inside the plotting functions and used through its object API with the
 Agg canvas, so no global backend is switched and nothing is shown on screen.
@@ -19,6 +28,7 @@ from __future__ import annotations
 import csv
 import io
 import json
+import logging
 import math
 import os
 import re
@@ -31,8 +41,15 @@ import numpy as np
 
 from ..errors import DataError
 from .metrics import FORGETTING_MODES, RecallMatrix
+from .statistics import CONFIDENCE, describe, excludes_zero, paired_difference
+
+log = logging.getLogger(__name__)
 
 RESULTS_FILE = "results.json"
+SUMMARY_FILE = "summary.json"
+# files the lifelong runner writes into a run folder before its results.json: a folder holding one
+# of them is a run that has not finished
+RUN_IN_PROGRESS_FILES = ("checkpoint.pt", "config.json", "metrics.jsonl")
 METRIC_KEYS = ("mIR@1", "mR@1", "F")
 # order of the methods in tables and legends; others follow alphabetically
 METHOD_ORDER = ("joint", "ft", "finetune", "incloud", "ccl", "lifelongpr")
@@ -92,12 +109,34 @@ def _read_run(results: Path) -> Run:
                method=data.get("label") or data["method"], seed=seed, matrix=matrix, stages=stages, data=dict(data))
 
 
-def load_runs(dirs: Iterable) -> list[Run]:
-    """Read the runs in ``dirs``. A directory is a run when it holds ``results.json``; otherwise
-    every sub-directory holding one is taken (one level down); a ``results.json`` path is also
-    accepted. Anything else raises :class:`DataError` naming it."""
+@dataclass
+class SkippedRun:
+    """A run folder left out of a report, and why."""
+
+    path: Path
+    reason: str
+
+
+def _unfinished(folder: Path) -> bool:
+    return any((folder / name).is_file() for name in RUN_IN_PROGRESS_FILES)
+
+
+def _skip(skipped: list[SkippedRun], folder: Path, reason: str) -> None:
+    log.warning("report: skipping %s (%s)", folder, reason)
+    skipped.append(SkippedRun(folder, reason))
+
+
+def load_runs(dirs: Iterable, skipped: list[SkippedRun] | None = None) -> list[Run]:
+    """Read the finished runs in ``dirs``. A directory is a run when it holds ``results.json``;
+    otherwise every sub-directory holding one is taken (one level down); a ``results.json`` path
+    is also accepted. Runs that have not finished (a run folder without ``results.json``, or
+    ``status`` other than ``finished``) are skipped with a warning and appended to ``skipped``.
+    Anything else raises :class:`DataError` naming it, and so do two runs of one (protocol,
+    backbone, label) with the same seed."""
     if isinstance(dirs, (str, os.PathLike)):
         dirs = [dirs]
+    if skipped is None:
+        skipped = []
     runs: list[Run] = []
     seen: set[Path] = set()
     for entry in dirs:
@@ -106,11 +145,17 @@ def load_runs(dirs: Iterable) -> list[Run]:
             candidates = [path]
         elif (path / RESULTS_FILE).is_file():
             candidates = [path / RESULTS_FILE]
+        elif path.is_dir() and _unfinished(path):
+            _skip(skipped, path, f"not finished: no {RESULTS_FILE} yet")
+            continue
         elif path.is_dir():
-            candidates = sorted(sub / RESULTS_FILE for sub in path.iterdir()
-                                if sub.is_dir() and (sub / RESULTS_FILE).is_file())
-            if not candidates:
+            subs = sorted(sub for sub in path.iterdir() if sub.is_dir())
+            candidates = [sub / RESULTS_FILE for sub in subs if (sub / RESULTS_FILE).is_file()]
+            unfinished = [sub for sub in subs if not (sub / RESULTS_FILE).is_file() and _unfinished(sub)]
+            if not candidates and not unfinished:
                 raise DataError(f"{path}: no {RESULTS_FILE} in it or in its sub-folders (not a run directory)")
+            for sub in unfinished:
+                _skip(skipped, sub, f"not finished: no {RESULTS_FILE} yet")
         elif path.exists():
             raise DataError(f"{path}: not a run directory (expected a folder holding {RESULTS_FILE})")
         else:
@@ -120,10 +165,32 @@ def load_runs(dirs: Iterable) -> list[Run]:
             if key in seen:
                 continue
             seen.add(key)
-            runs.append(_read_run(results))
+            run = _read_run(results)
+            status = run.data.get("status", "finished")  # results written by hand may omit it
+            if status != "finished":
+                _skip(skipped, run.path, f"not finished: status {status!r} in {RESULTS_FILE}")
+                continue
+            runs.append(run)
     if not runs:
+        if skipped:
+            raise DataError("no finished run to report: " + "; ".join(f"{s.path} ({s.reason})" for s in skipped))
         raise DataError("no run directories given")
+    _check_duplicates(runs)
     return runs
+
+
+def _check_duplicates(runs: list[Run]) -> None:
+    """Two runs of one (protocol, backbone, label) with the same seed would count one seed twice
+    in every mean and interval; refuse them, naming both folders."""
+    first: dict[tuple, Run] = {}
+    for run in runs:
+        key = (run.protocol, run.backbone, run.method, run.seed)
+        other = first.setdefault(key, run)
+        if other is not run:
+            seed = "no seed recorded" if run.seed is None else f"seed {run.seed}"
+            raise DataError(f"duplicate runs: {other.path} and {run.path} are both {run.method!r} on "
+                            f"{run.protocol} / {run.backbone} with {seed}; report one of them "
+                            "(or give one another label with --set name=...)")
 
 
 # -- grouping and tables ----------------------------------------------------------------------
@@ -145,35 +212,86 @@ def group_runs(runs: Iterable[Run]) -> dict[tuple[str, str, str], list[Run]]:
     return {k: sorted(groups[k], key=lambda r: (r.seed is None, r.seed or 0, str(r.path))) for k in order}
 
 
-def _stats(values: list[float]) -> tuple[float, float | None]:
-    mean = float(np.mean(values))
-    std = float(np.std(values, ddof=1)) if len(values) > 1 else None
-    return mean, std
+def _fmt(value: float, digits: int = 2, signed: bool = False) -> str:
+    return f"{value:+.{digits}f}" if signed else f"{value:.{digits}f}"
 
 
-def format_value(mean: float, std: float | None, n: int, digits: int = 2) -> str:
-    """``"83.75"`` for one run, ``"83.75 ± 0.42 (2 seeds)"`` for several."""
-    if n <= 1 or std is None:
-        return f"{mean:.{digits}f}"
-    return f"{mean:.{digits}f} ± {std:.{digits}f} ({n} seeds)"
+def format_value(stats: Mapping, digits: int = 2) -> str:
+    """``"83.75"`` for one run, ``"83.75 ± 0.42 [79.98, 87.52]"`` (mean ± std [95% interval])
+    for several; ``stats`` as :func:`~.statistics.describe` returns it."""
+    if stats["std"] is None:
+        return _fmt(stats["mean"], digits)
+    lo, hi = stats["ci95"]
+    return f"{_fmt(stats['mean'], digits)} ± {_fmt(stats['std'], digits)} [{_fmt(lo, digits)}, {_fmt(hi, digits)}]"
+
+
+def summary_groups(runs: Iterable[Run], forgetting: str = "paper") -> list[dict]:
+    """One entry per (protocol, backbone, label), in table order: ``{"protocol", "backbone",
+    "method" (the label), "n", "seeds", "runs", "metrics": {metric: {"mean", "std", "ci95"}}}``."""
+    if forgetting not in FORGETTING_MODES:
+        raise DataError(f"forgetting must be one of {FORGETTING_MODES}, got {forgetting!r}")
+    out = []
+    for (protocol, backbone, method), members in group_runs(runs).items():
+        per_run = [r.metrics(forgetting) for r in members]
+        out.append({
+            "protocol": protocol, "backbone": backbone, "method": method, "n": len(members),
+            "seeds": [r.seed for r in members], "runs": [str(r.path) for r in members],
+            "metrics": {key: describe([m[key] for m in per_run]) for key in METRIC_KEYS},
+            # kept for the CSV: F by the other definition, mean and std only
+            "F_published": describe([m["F_published"] for m in per_run]),
+        })
+    return out
+
+
+def summary_paired(runs: Iterable[Run], forgetting: str = "paper") -> list[dict]:
+    """Every two labels of one (protocol, backbone), compared over the seeds both ran, one entry
+    per metric: ``{"protocol", "backbone", "a", "b", "metric", "n", "seeds", "mean_diff" (a - b),
+    "ci95", "p_value"}``. ``a`` is the label further down the table (the methods are listed
+    baselines first, so a positive mR@1 difference is ``a``'s gain)."""
+    by_setting: dict[tuple[str, str], dict[str, list[Run]]] = {}
+    for (protocol, backbone, method), members in group_runs(runs).items():
+        by_setting.setdefault((protocol, backbone), {})[method] = members
+    out = []
+    for (protocol, backbone), labels in by_setting.items():
+        names = list(labels)  # table order
+        for i, b in enumerate(names):
+            for a in names[i + 1:]:
+                runs_a = {r.seed: r.metrics(forgetting) for r in labels[a] if r.seed is not None}
+                runs_b = {r.seed: r.metrics(forgetting) for r in labels[b] if r.seed is not None}
+                common = sorted(set(runs_a) & set(runs_b))
+                for key in METRIC_KEYS:
+                    diff = paired_difference([runs_a[s][key] for s in common],
+                                             [runs_b[s][key] for s in common])
+                    out.append({"protocol": protocol, "backbone": backbone, "a": a, "b": b,
+                                "metric": key, "seeds": common, **diff})
+    return out
+
+
+def summary(runs: Iterable[Run], forgetting: str = "paper", skipped: Iterable[SkippedRun] = ()) -> dict:
+    """The content of ``summary.json`` (see docs/metrics.md)."""
+    runs = list(runs)
+    return {
+        "forgetting": forgetting,
+        "confidence": CONFIDENCE,
+        "groups": [{k: v for k, v in g.items() if k != "F_published"} for g in summary_groups(runs, forgetting)],
+        "paired": summary_paired(runs, forgetting),
+        "skipped": [{"path": str(s.path), "reason": s.reason} for s in skipped],
+    }
 
 
 def comparison_rows(runs: Iterable[Run], forgetting: str = "paper") -> list[dict]:
     """One dict per (protocol, backbone, method): formatted cells and the numbers behind them."""
-    if forgetting not in FORGETTING_MODES:
-        raise DataError(f"forgetting must be one of {FORGETTING_MODES}, got {forgetting!r}")
     rows = []
-    for (protocol, backbone, method), members in group_runs(runs).items():
-        per_run = [r.metrics(forgetting) for r in members]
-        row = {"protocol": protocol, "backbone": backbone, "method": method, "seeds": len(members)}
-        numbers = {}
-        for key in METRIC_KEYS + ("F_published",):
-            mean, std = _stats([m[key] for m in per_run])
-            numbers[f"{key}_mean"] = mean
-            numbers[f"{key}_std"] = std
+    for group in summary_groups(runs, forgetting):
+        row = {"protocol": group["protocol"], "backbone": group["backbone"], "method": group["method"],
+               "seeds": group["n"]}
+        stats = {**group["metrics"], "F_published": group["F_published"]}
+        for key, values in stats.items():
             if key in METRIC_KEYS:
-                row[key] = format_value(mean, std, len(members))
-        row.update(numbers)
+                row[key] = format_value(values)
+            row[f"{key}_mean"] = values["mean"]
+            row[f"{key}_std"] = values["std"]
+            row[f"{key}_ci95_low"], row[f"{key}_ci95_high"] = values["ci95"] or (None, None)
         rows.append(row)
     return rows
 
@@ -181,18 +299,84 @@ def comparison_rows(runs: Iterable[Run], forgetting: str = "paper") -> list[dict
 def comparison_table(runs: Iterable[Run], forgetting: str = "paper") -> str:
     """Markdown table of mIR@1, mR@1 and F (percent) per (protocol, backbone, method)."""
     rows = comparison_rows(runs, forgetting)
-    header = ["protocol", "backbone", "method", "mIR@1", "mR@1", "F"]
+    header = ["protocol", "backbone", "method", "n", "mIR@1", "mR@1", "F"]
     lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
     for row in rows:
-        lines.append("| " + " | ".join(str(row[h]) for h in header) + " |")
+        cells = [str(row["seeds"]) if h == "n" else str(row[h]) for h in header]
+        lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
+
+
+def _paired_cell(entry: Mapping) -> str:
+    if entry["mean_diff"] is None:
+        return "no common seed"
+    if entry["ci95"] is None:
+        return f"{_fmt(entry['mean_diff'], signed=True)} (1 common seed: no interval)"
+    lo, hi = entry["ci95"]
+    mark = " *" if excludes_zero(entry["ci95"]) else ""
+    p = entry["p_value"]
+    p_text = f"p {p:.3f}" if p >= 0.001 else "p < 0.001"
+    return f"{_fmt(entry['mean_diff'], signed=True)} [{_fmt(lo, signed=True)}, {_fmt(hi, signed=True)}] {p_text}{mark}"
+
+
+def paired_table(runs: Iterable[Run], forgetting: str = "paper") -> str:
+    """Markdown: the paired differences of every (protocol, backbone) whose labels have at least
+    two seeds, with the 95% interval, the p-value and ``*`` where the interval excludes 0; a
+    plain sentence for a (protocol, backbone) with one seed per label."""
+    runs = list(runs)
+    groups = summary_groups(runs, forgetting)
+    paired = summary_paired(runs, forgetting)
+    parts = []
+    header = ["protocol", "backbone", "a − b", "n", "mIR@1", "mR@1", "F"]
+    rows = []
+    for protocol, backbone in dict.fromkeys((g["protocol"], g["backbone"]) for g in groups):
+        members = [g for g in groups if (g["protocol"], g["backbone"]) == (protocol, backbone)]
+        if len(members) < 2:
+            continue
+        if all(g["n"] == 1 for g in members):
+            seeds = sorted({s for g in members for s in g["seeds"]}, key=lambda s: (s is None, s or 0))
+            seed_text = ", ".join("none recorded" if s is None else str(s) for s in seeds)
+            parts.append(f"{protocol} / {backbone}: one seed per method (seed {seed_text}), so no "
+                         "intervals and no paired tests; run two or more seeds of each method for them.")
+            continue
+        entries = [p for p in paired if (p["protocol"], p["backbone"]) == (protocol, backbone)]
+        for i in range(0, len(entries), len(METRIC_KEYS)):
+            by_metric = {e["metric"]: e for e in entries[i:i + len(METRIC_KEYS)]}
+            first = entries[i]
+            rows.append([protocol, backbone, f"{first['a']} − {first['b']}", str(first["n"])]
+                        + [_paired_cell(by_metric[k]) for k in ("mIR@1", "mR@1", "F")])
+    if rows:
+        lines = [f"Paired differences a − b over the seeds both ran: mean [{CONFIDENCE:.0%} Student-t "
+                 "interval], two-sided paired t-test p; * the interval excludes 0.", "",
+                 "| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
+        lines += ["| " + " | ".join(r) + " |" for r in rows]
+        parts.insert(0, "\n".join(lines))
+    return "\n\n".join(parts) + ("\n" if parts else "")
+
+
+def comparison_markdown(runs: Iterable[Run], forgetting: str = "paper",
+                        skipped: Iterable[SkippedRun] = ()) -> str:
+    """The content of ``comparison.md``: the table of every group, the paired differences and the
+    runs left out."""
+    runs = list(runs)
+    legend = (f"mean ± sample std (ddof 1) [{CONFIDENCE:.0%} Student-t interval of the mean] over n "
+              f"seeds; one seed: its value. F: {forgetting} definition.")
+    parts = [comparison_table(runs, forgetting), legend + "\n"]
+    paired = paired_table(runs, forgetting)
+    if paired:
+        parts.append(paired)
+    skipped = list(skipped)
+    if skipped:
+        parts.append("Skipped: " + "; ".join(f"{s.path} ({s.reason})" for s in skipped) + "\n")
+    return "\n".join(parts)
 
 
 def comparison_csv(runs: Iterable[Run], forgetting: str = "paper") -> str:
     rows = comparison_rows(runs, forgetting)
-    fields = ["protocol", "backbone", "method", "seeds", "mIR@1", "mR@1", "F",
-              "mIR@1_mean", "mIR@1_std", "mR@1_mean", "mR@1_std", "F_mean", "F_std",
-              "F_published_mean", "F_published_std"]
+    fields = ["protocol", "backbone", "method", "seeds", "mIR@1", "mR@1", "F"]
+    for key in METRIC_KEYS:
+        fields += [f"{key}_mean", f"{key}_std", f"{key}_ci95_low", f"{key}_ci95_high"]
+    fields += ["F_published_mean", "F_published_std"]
     buf = io.StringIO()
     writer = csv.DictWriter(buf, fieldnames=fields, lineterminator="\n")
     writer.writeheader()
@@ -418,17 +602,20 @@ def _write_text(path: Path, text: str) -> None:
 
 
 def write_report(dirs, out, forgetting: str = "paper") -> str:
-    """Write ``comparison.md``, ``comparison.csv``, ``heatmaps_<protocol>_<backbone>.png``,
-    ``recall_over_stages_<protocol>_<backbone>.png`` and, when some run keeps a replay memory,
-    ``allocation_<protocol>_<backbone>.png`` into ``out``; return the markdown table."""
-    runs = load_runs(dirs)
+    """Write ``comparison.md``, ``comparison.csv``, ``summary.json``,
+    ``heatmaps_<protocol>_<backbone>.png``, ``recall_over_stages_<protocol>_<backbone>.png`` and,
+    when some run keeps a replay memory, ``allocation_<protocol>_<backbone>.png`` into ``out``;
+    return the markdown of ``comparison.md``."""
+    skipped: list[SkippedRun] = []
+    runs = load_runs(dirs, skipped)
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise DataError(f"{out}: --out must be a directory")
     out.mkdir(parents=True, exist_ok=True)
-    table = comparison_table(runs, forgetting)
-    _write_text(out / "comparison.md", table)
+    markdown = comparison_markdown(runs, forgetting, skipped)
+    _write_text(out / "comparison.md", markdown)
     _write_text(out / "comparison.csv", comparison_csv(runs, forgetting))
+    _write_text(out / SUMMARY_FILE, json.dumps(summary(runs, forgetting, skipped), indent=2, allow_nan=False) + "\n")
     by_figure: dict[tuple[str, str], list[Run]] = {}
     for run in runs:
         by_figure.setdefault((run.protocol, run.backbone), []).append(run)
@@ -438,4 +625,4 @@ def write_report(dirs, out, forgetting: str = "paper") -> str:
         plot_recall_over_stages(members, out / f"recall_over_stages_{name}.png")
         if any(allocation_table(r) for r in members):
             plot_allocation(members, out / f"allocation_{name}.png")
-    return table
+    return markdown
