@@ -1,31 +1,38 @@
 """LifelongPR's prompt module (paper, "CL framework based on prompt learning"): ``(B, N, 3) -> (B, N, d')``.
 
-``P(x) = MLP_out(Attn(MLP_in(x), Q))``:
+``P(x) = MLP_out(Attn(MLP_in(x), Q))``, sample-adaptive as the paper asks: the learnable prompts
+``Q`` "act as the Query" and interact with ``MLP_in(x)`` "to extract domain-specific information
+related to x", so each cloud gets its own prompts, and each point then reads its cloud's prompts:
 
-- ``MLP_in``: per point, Linear 3 -> 128, ReLU, Linear 128 -> 8 (``dim``);
+- ``MLP_in``: per point, Linear 3 -> 128, ReLU, Linear 128 -> 8 (``dim``): the cloud's features ``f``;
 - ``Q``: 64 learnable prompts of dimension 8 (``num_prompts x dim``), normal(0, 0.02) as BLIP-2's
-  query tokens;
-- ``num_blocks = 2`` Q-Former-style blocks, each (pre-LayerNorm transformer layout, residual
-  around every sub-layer):
+  query tokens, copied for every cloud of the batch;
+- ``num_blocks = 2`` Q-Former blocks on the prompts (pre-LayerNorm, residual around every
+  sub-layer), each:
 
   1. self-attention among the prompts: ``Q <- Q + SelfAttn(LN(Q))``;
-  2. cross-attention in which the per-point features attend to the prompts:
-     ``x <- x + CrossAttn(query=LN(x), key=value=LN(Q))``;
-  3. feed-forward on the points: ``x <- x + FFN(LN(x))``, FFN = Linear 8 -> 64, ReLU, Linear 64 -> 8.
+  2. cross-attention with the prompts as queries and the cloud's features as keys and values:
+     ``Q <- Q + CrossAttn(query=LN(Q), key=value=LN(f))`` -- the prompts read the cloud;
+  3. feed-forward on the prompts: ``Q <- Q + FFN(LN(Q))``, FFN = Linear 8 -> 64, ReLU, Linear 64 -> 8;
 
-  Attention is ``torch.nn.MultiheadAttention`` (``batch_first``, ``num_heads`` heads, no dropout).
+- the read-out: each point attends to its cloud's prompts, ``f <- f + CrossAttn(query=LN(f),
+  key=value=LN(Q))``, then ``f <- f + FFN(LN(f))``;
 - ``MLP_out``: per point, Linear 8 -> 64, ReLU, Linear 64 -> d' (the backbone's ``prompt_dim``).
+
+Attention is ``torch.nn.MultiheadAttention`` (``batch_first``, ``num_heads`` heads, no dropout). No
+positional encoding: the prompts are invariant to the order of the points and each point's output
+follows its point (permutation equivariant).
 
 Choices, documented:
 
-- The paper says the prompts "act as the Query"; its output, however, is one vector per point, so
-  the cross-attention takes the points as queries and the prompts as keys/values, as the LifelongPR
-  release's ``QFormer`` does (``ca_layers[i](x, query)``). The prompts are then updated only by
-  self-attention, so they do not depend on the cloud: they are computed once per forward pass and
-  broadcast over the batch.
+- The release's points attend to prompts that never see the cloud (its only cloud-level context is
+  an InstanceNorm over the points), which makes each point's prompt a fixed function of its own
+  coordinates; REFERENCE.md and the paper's "sample-adaptive" call for the Q-Former pattern above,
+  where the cross-attention from the prompts to the cloud is the module's core. The paper does not
+  say how the per-point output is read off the prompts: one cross-attention from the points.
 - The release uses SuperGlue-style attentional propagation (MLP on ``[x, message]``), no LayerNorm,
-  4 heads of width 2, one FFN shared by both blocks with dropout 0.5. We use the standard
-  transformer block (LayerNorm, one FFN per block, no dropout, 1 head by default) as the brief asks.
+  4 heads of width 2 and dropout 0.5; we use the standard transformer block (LayerNorm, one FFN per
+  block, no dropout, 1 head by default).
 - ``MLP_out``'s last layer is initialised to zero (weights and bias), so an untrained prompt module
   outputs exactly zero and ``backbone(x, prompt_module(x)) == backbone(x)``: inserting the module
   after stage 0 starts the continual stage from the trained backbone, unperturbed. Gradients still
@@ -41,26 +48,47 @@ from torch import nn
 from ..errors import LifelongPRError
 
 
+def _ffn(dim: int, hidden: int) -> nn.Sequential:
+    return nn.Sequential(nn.Linear(dim, hidden), nn.ReLU(), nn.Linear(hidden, dim))
+
+
 class PromptBlock(nn.Module):
-    """One Q-Former-style block: prompt self-attention, point-to-prompt cross-attention, point FFN."""
+    """One Q-Former block: prompt self-attention, prompts reading the cloud, prompt FFN."""
 
     def __init__(self, dim: int, num_heads: int, ffn_dim: int) -> None:
         super().__init__()
-        self.norm_p1 = nn.LayerNorm(dim)
+        self.norm_self = nn.LayerNorm(dim)
         self.self_attn = nn.MultiheadAttention(dim, num_heads, batch_first=True)
-        self.norm_x1 = nn.LayerNorm(dim)
-        self.norm_p2 = nn.LayerNorm(dim)
+        self.norm_query = nn.LayerNorm(dim)
+        self.norm_cloud = nn.LayerNorm(dim)
         self.cross_attn = nn.MultiheadAttention(dim, num_heads, batch_first=True)
-        self.norm_x2 = nn.LayerNorm(dim)
-        self.ffn = nn.Sequential(nn.Linear(dim, ffn_dim), nn.ReLU(), nn.Linear(ffn_dim, dim))
+        self.norm_ffn = nn.LayerNorm(dim)
+        self.ffn = _ffn(dim, ffn_dim)
 
-    def forward(self, x: torch.Tensor, prompts: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        p = self.norm_p1(prompts)
+    def forward(self, prompts: torch.Tensor, features: torch.Tensor) -> torch.Tensor:
+        """``prompts`` (B, k, d) of each cloud, ``features`` (B, N, d) -> the updated prompts."""
+        p = self.norm_self(prompts)
         prompts = prompts + self.self_attn(p, p, p, need_weights=False)[0]
-        kv = self.norm_p2(prompts).expand(x.shape[0], -1, -1)
-        x = x + self.cross_attn(self.norm_x1(x), kv, kv, need_weights=False)[0]
-        x = x + self.ffn(self.norm_x2(x))
-        return x, prompts
+        cloud = self.norm_cloud(features)
+        prompts = prompts + self.cross_attn(self.norm_query(prompts), cloud, cloud, need_weights=False)[0]
+        return prompts + self.ffn(self.norm_ffn(prompts))
+
+
+class PromptReadout(nn.Module):
+    """Each point reads its cloud's prompts: point-to-prompt cross-attention, then a point FFN."""
+
+    def __init__(self, dim: int, num_heads: int, ffn_dim: int) -> None:
+        super().__init__()
+        self.norm_points = nn.LayerNorm(dim)
+        self.norm_prompts = nn.LayerNorm(dim)
+        self.cross_attn = nn.MultiheadAttention(dim, num_heads, batch_first=True)
+        self.norm_ffn = nn.LayerNorm(dim)
+        self.ffn = _ffn(dim, ffn_dim)
+
+    def forward(self, features: torch.Tensor, prompts: torch.Tensor) -> torch.Tensor:
+        kv = self.norm_prompts(prompts)
+        features = features + self.cross_attn(self.norm_points(features), kv, kv, need_weights=False)[0]
+        return features + self.ffn(self.norm_ffn(features))
 
 
 class PromptModule(nn.Module):
@@ -84,17 +112,22 @@ class PromptModule(nn.Module):
         self.mlp_in = nn.Sequential(nn.Linear(3, hidden_in), nn.ReLU(), nn.Linear(hidden_in, dim))
         self.prompts = nn.Parameter(torch.randn(1, num_prompts, dim) * 0.02)
         self.blocks = nn.ModuleList(PromptBlock(dim, num_heads, ffn_dim) for _ in range(num_blocks))
+        self.readout = PromptReadout(dim, num_heads, ffn_dim)
         self.mlp_out = nn.Sequential(nn.Linear(dim, hidden_out), nn.ReLU(),
                                      nn.Linear(hidden_out, prompt_dim))
         nn.init.zeros_(self.mlp_out[-1].weight)
         nn.init.zeros_(self.mlp_out[-1].bias)
 
+    def cloud_prompts(self, features: torch.Tensor) -> torch.Tensor:
+        """The prompts of each cloud (B, k, d) after the blocks have read its features (B, N, d)."""
+        prompts = self.prompts.expand(features.shape[0], -1, -1)
+        for block in self.blocks:
+            prompts = block(prompts, features)
+        return prompts
+
     def forward(self, clouds: torch.Tensor) -> torch.Tensor:
         if not isinstance(clouds, torch.Tensor) or clouds.dim() != 3 or clouds.shape[-1] != 3:
             shape = tuple(clouds.shape) if isinstance(clouds, torch.Tensor) else type(clouds).__name__
             raise LifelongPRError(f"PromptModule: expected clouds of shape (B, N, 3), got {shape}")
-        x = self.mlp_in(clouds)
-        prompts = self.prompts
-        for block in self.blocks:
-            x, prompts = block(x, prompts)
-        return self.mlp_out(x)
+        features = self.mlp_in(clouds)
+        return self.mlp_out(self.readout(features, self.cloud_prompts(features)))
