@@ -28,6 +28,6 @@ run f-greedy-infoq-prompt  memory.select=greedy memory.forget=greedy memory.info
 # Table 5: the other training strategies (with the full replay selection)
 run strategy-one-stage     method.training_strategy=one-stage
 run strategy-prompt-only   method.training_strategy=prompt-only
-# which features feed InfoQ and the diversity term: the model's descriptors (default) or positions
-run features-position      memory.features=position
+# the diversity score without its feature term (the spatial term of Eq. 7 alone)
+run diversity-spatial      memory.diversity=spatial
 lifelongpr report "$out" --out "$out/report"

@@ -53,8 +53,9 @@ def _two_env_protocol(protocol: Path, tmp_path: Path) -> Path:
 def test_every_method_runs_two_stages(protocol, tmp_path, method):
     two = _two_env_protocol(protocol, tmp_path)
     extra = ["method.prompt_epochs=1", "method.backbone_epochs=1"] if method == "lifelongpr" else []
-    if method == "ccl":
-        extra = ["method.negatives_first=16", "method.negatives_later=8"]
+    if method == "ccl":  # CCL's own schedule (200 epochs, then 60) shrunk like the others
+        extra = ["method.negatives_first=16", "method.negatives_later=8", "method.first_epochs=2",
+                 "method.first_milestones=[1]", "method.epochs=2"]
     out = tmp_path / method
     assert main(_run_args(two, method, out, extra)) == 0
     results = json.loads((out / "results.json").read_text())
@@ -64,6 +65,10 @@ def test_every_method_runs_two_stages(protocol, tmp_path, method):
     assert R[0][1] is None and all(isinstance(R[t][e], float) for t in range(2) for e in range(t + 1))
     assert 0.0 <= R[0][0] <= 100.0  # measured, not assumed
     assert set(results["metrics"]) >= {"mR@1", "mIR@1", "F", "F_published"}
+    # the plan it trained, as `lifelongpr plan` prints it
+    plan = results["plan"]
+    assert plan["method"] == method and [s["environment"] for s in plan["stages"]] == ["oxford", "dcc"]
+    assert all(p["epochs"] >= 1 for s in plan["stages"] for p in s["phases"])
     assert len(results["stages"]) == 2 and results["stages"][0]["seconds"] > 0
     assert (out / "results.md").is_file() and (out / "model.pt").is_file()
     state = load_checkpoint(out / "checkpoint.pt")
@@ -249,7 +254,7 @@ def test_demo_end_to_end_on_tiny_settings(tmp_path, capsys):
     settings = tmp_path / "demo.yaml"
     settings.write_text(
         "protocol: synth-seq1\nscale: tiny\nseed: 0\nbackbone: minkloc3d\nmethods: [ft, lifelongpr]\n"
-        "overrides: [train.epochs=1, train.batch_size=8, train.batch_size_limit=8, "
+        "overrides: [train.epochs=1, 'train.milestones=[]', train.batch_size=8, train.batch_size_limit=8, "
         "train.batches_per_epoch=1, memory.k_total=8]\n"
         "method_overrides:\n  lifelongpr: [method.prompt_epochs=1, method.backbone_epochs=1]\n")
     assert main(["demo", "--out", str(tmp_path / "demo"), "--config", str(settings), "--quiet"]) == 0

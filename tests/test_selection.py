@@ -140,3 +140,22 @@ def test_policies_cover_table4():
     with pytest.raises(LifelongPRError):
         make_policy("g")
     assert SelectionPolicy(tau=float("inf")).tau == float("inf")
+
+
+def test_spatial_diversity_is_the_spatial_term_alone():
+    """memory.diversity=spatial: Eq. 7 without its feature term; the descriptors then change nothing."""
+    from lifelongpr.memory.selection import SelectionPolicy, greedy_select
+
+    rng = np.random.default_rng(0)
+    positions = rng.uniform(0, 3000, (120, 2))
+    features = rng.normal(size=(120, 16))
+    other = rng.normal(size=(120, 16))
+    spatial = SelectionPolicy(diversity="spatial")
+    a = spatial.choose(positions, features, 10, np.random.default_rng(1))
+    b = spatial.choose(positions, other, 10, np.random.default_rng(1))
+    np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(a, greedy_select(positions, np.ones((120, 1)), 10, 4.0, seed=np.random.default_rng(1)))
+    full = SelectionPolicy().choose(positions, features, 10, np.random.default_rng(1))
+    assert not np.array_equal(full, a)
+    with pytest.raises(Exception, match="diversity"):
+        SelectionPolicy(diversity="features")

@@ -24,7 +24,7 @@ def _model(name):
 
 @pytest.mark.parametrize("backbone", ["minkloc3d", "pointnetvlad"])
 def test_phase_gradients_reach_only_the_trained_part(backbone):
-    strategy = LifelongPR({"prompt_epochs": 1, "backbone_epochs": 1}, TrainConfig(epochs=1))
+    strategy = LifelongPR({"prompt_epochs": 1, "backbone_epochs": 1}, TrainConfig(epochs=1, milestones=[]))
     prompt_phase, backbone_phase = strategy.phases(1)
     assert (prompt_phase.trainable, backbone_phase.trainable) == ("prompt", "backbone")
     clouds = torch.rand(4, 256, 3) * 2 - 1
@@ -39,18 +39,76 @@ def test_phase_gradients_reach_only_the_trained_part(backbone):
 
 
 def test_training_strategies_and_first_stage():
-    cfg = TrainConfig(epochs=3, first_stage_epochs=5)
+    cfg = TrainConfig(epochs=3, milestones=[2], first_stage_epochs=5)
     two = LifelongPR({"prompt_epochs": 2, "backbone_epochs": 4}, cfg)
     assert [(p.trainable, p.epochs, p.lr) for p in two.phases(0)] == [("all", 5, cfg.lr)]
     assert [(p.trainable, p.epochs) for p in two.phases(1)] == [("prompt", 2), ("backbone", 4)]
     assert [p.lr for p in two.phases(2)] == [1e-3, 2e-4]
     one = LifelongPR({"training_strategy": "one-stage"}, cfg)
-    assert [(p.trainable, p.use_prompt) for p in one.phases(1)] == [("all", True)]
+    assert [(p.trainable, p.use_prompt, p.lr) for p in one.phases(1)] == [
+        ("all", True, {"prompt": 1e-3, "backbone": 2e-4})]
     only = LifelongPR({"training_strategy": "prompt-only"}, cfg)
     assert [p.trainable for p in only.phases(1)] == ["prompt"]
     plain = LifelongPR({"prompt": False}, cfg)
-    assert [(p.trainable, p.use_prompt) for p in plain.phases(1)] == [("backbone", False)]
+    assert [(p.trainable, p.use_prompt, p.lr) for p in plain.phases(1)] == [("all", False, 1e-3)]
     with pytest.raises(ConfigError, match="training_strategy"):
         LifelongPR({"prompt": False, "training_strategy": "prompt-only"}, cfg)
     with pytest.raises(ConfigError, match="method.prompt_lr"):
         LifelongPR({"prompt_lr": "fast"}, cfg)
+
+
+def test_shipped_recipe_is_the_papers():
+    """Paper "Implementation details" / REFERENCE.md section 2: 60 epochs x0.1 at 30 for the first
+    stage, then 40 + 40 (prompt at 1e-3, backbone at 2e-4), x0.1 at 20 in each phase; 40 epochs at
+    1e-3 without the prompt."""
+    from lifelongpr.config import build_run_config
+    from lifelongpr.engine.runner import create_strategy
+
+    def phases(*overrides):
+        cfg = build_run_config("seq1", "lifelongpr", "minkloc3d", overrides=list(overrides))
+        strategy = create_strategy(cfg)
+        return [[(p.name, p.epochs, p.lr, p.milestones, p.trainable) for p in strategy.phases(s)]
+                for s in (0, 1)]
+
+    assert phases() == [[("train", 60, 1e-3, [30], "all")],
+                        [("prompt", 40, 1e-3, [20], "prompt"), ("backbone", 40, 2e-4, [20], "backbone")]]
+    assert phases("method.prompt=false")[1] == [("train", 40, 1e-3, [20], "all")]
+    assert phases("method.training_strategy=one-stage")[1] == [
+        ("joint", 40, {"prompt": 1e-3, "backbone": 2e-4}, [20], "all")]
+
+
+def test_epoch_scale_keeps_the_proportions():
+    from lifelongpr.strategies.base import scaled_schedule
+
+    assert scaled_schedule(60, [30], 0.1) == (6, [3])
+    assert scaled_schedule(40, [20], 0.1) == (4, [2])
+    assert scaled_schedule(200, [120, 160], 0.1) == (20, [12, 16])
+    assert scaled_schedule(40, [20], 0.02) == (1, [])  # too short to hold a drop
+    assert scaled_schedule(60, [30], 1.0) == (60, [30])
+    cfg = TrainConfig(epoch_scale=0.1)
+    assert [(p.epochs, p.milestones) for p in LifelongPR({}, cfg).phases(1)] == [(4, [2]), (4, [2])]
+
+
+@pytest.mark.parametrize("params, train, key", [
+    ({"prompt_epochs": 0}, {}, "method.prompt_epochs"),
+    ({"milestones": [50]}, {}, "method.milestones"),
+    ({}, {"epochs": 10}, "train.milestones"),  # the default drop at 30 lies past 10 epochs
+    ({}, {"epochs": 0, "milestones": []}, "train.epochs"),
+    ({"milestones": [3, 2]}, {}, "method.milestones"),
+])
+def test_impossible_schedules_name_their_key(params, train, key):
+    with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
+        LifelongPR(params, TrainConfig(**train))
+
+
+def test_one_stage_trains_two_parameter_groups():
+    from lifelongpr.engine.trainer import parameter_groups
+
+    model = _model("minkloc3d")
+    (phase,) = LifelongPR({"training_strategy": "one-stage"}, TrainConfig()).phases(1)
+    set_phase_trainable(model, phase)
+    groups = parameter_groups(model, [], phase)
+    prompt_ids = {id(p) for p in model.prompt.parameters()}
+    assert [g["lr"] for g in groups] == [1e-3, 2e-4]
+    assert {id(p) for p in groups[0]["params"]} == prompt_ids
+    assert {id(p) for p in groups[1]["params"]} == {id(p) for p in model.backbone.parameters()}

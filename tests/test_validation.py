@@ -104,7 +104,7 @@ def test_validation_protocol_runs(tmp_path, capsys):
     data["environments"] = data["environments"][:2]
     two = tmp_path / "two.yaml"
     two.write_text(yaml.safe_dump(data))
-    fast = ["train.epochs=1", "train.batch_size=8", "train.batch_size_limit=8", "train.batches_per_epoch=1"]
+    fast = ["train.epochs=1", "train.milestones=[]", "train.batch_size=8", "train.batch_size_limit=8", "train.batches_per_epoch=1"]
     args = ["run", "--protocol", str(two), "--method", "ft", "--backbone", "minkloc3d",
             "--out", str(tmp_path / "run"), "--quiet"]
     for item in fast:

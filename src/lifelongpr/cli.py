@@ -21,6 +21,7 @@ COMMANDS = {
     "train": "train a backbone on one environment of a protocol",
     "eval": "evaluate a checkpoint on a protocol's environments",
     "run": "a lifelong run: train a method over a protocol's environments in order",
+    "plan": "print a run's training plan (stages, phases, rates, memory) as JSON; needs no data",
     "report": "compare run directories: tables, recall-matrix heatmaps, recall over stages",
     "transfer": "transfer matrix: models trained on one environment each, evaluated on every one",
     "cross-domain": "domain shift on shared places: one synthetic world scanned with each domain's sensor and recipe",

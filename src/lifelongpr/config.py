@@ -239,6 +239,11 @@ class TrainConfig:
     # DataLoader processes reading training clouds (0: read in the training process). Augmentation
     # and collation stay in the training process, so results do not depend on this number.
     num_workers: int = 0
+    # Multiplies the epochs of every phase of every method (milestones keep their fraction of the
+    # phase), so an experiment file can shrink the papers' recipes for a CPU while keeping their
+    # proportions: 0.1 trains InCloud's 60 epochs as 6 (lr drop at 3) and LifelongPR's 40 + 40 as
+    # 4 + 4 (drops at 2). ``lifelongpr plan`` shows the result.
+    epoch_scale: float = 1.0
     augment: AugmentConfig = field(default_factory=AugmentConfig)
 
 
@@ -252,7 +257,13 @@ class ModelConfig:
 
 @dataclass
 class MemoryConfig:
-    """Replay memory and its selection policy (LifelongPR's selection and the baselines' random one)."""
+    """Replay memory and its selection policy (LifelongPR's selection and the baselines' random one).
+
+    InfoQ and the feature term of the diversity score (Eq. 7) use the model's L2-normalised
+    descriptors of the environment's training submaps (the paper does not say which descriptor).
+    ``diversity: spatial`` keeps only the spatial term of Eq. 7, to measure what the feature term adds.
+    ``alpha``: see :class:`lifelongpr.memory.selection.SelectionPolicy`.
+    """
 
     k_total: int = 256
     select: typing.Literal["random", "greedy"] = "random"
@@ -263,7 +274,7 @@ class MemoryConfig:
     gamma: float = 0.2
     eps: float = 1e-6
     d_thr: float = 1000.0
-    features: typing.Literal["descriptor", "position"] = "descriptor"
+    diversity: typing.Literal["spatial+feature", "spatial"] = "spatial+feature"
 
 
 @dataclass
@@ -291,18 +302,92 @@ class RunConfig:
     base_model: str = ""
 
 
+def shipped_defaults(data: Mapping[str, Any]) -> dict:
+    """The shipped YAML of the backbone and the method that ``data`` names: the layers a run
+    configuration is built on (``configs/backbones/<b>.yaml``, then ``configs/methods/<m>.yaml``).
+
+    A method's recipe lives partly in its YAML (LifelongPR's greedy replay with InfoQ is a
+    ``memory`` section there), so a configuration that names a method without these layers would
+    silently train another method.
+    """
+    layers: dict = {}
+    backbone = (data.get("model") or {}).get("backbone", ModelConfig().backbone)
+    method = (data.get("method") or {}).get("name", "ft")
+    for name, kind in ((backbone, "backbones"), (method, "methods")):
+        if not isinstance(name, str):
+            continue  # a wrong type is reported, naming its key, when the dataclasses are built
+        shipped = PACKAGE_CONFIG_DIR / kind / f"{name}.yaml"
+        if shipped.is_file():
+            layers = merge_dicts(layers, read_yaml(shipped))
+    return layers
+
+
 def load_config(path: str | Path | None = None, overrides: list[str] | None = None,
                 base: Mapping[str, Any] | None = None) -> RunConfig:
-    """Load a :class:`RunConfig` from ``base`` (a mapping), then the YAML at ``path``, then overrides."""
+    """A :class:`RunConfig` from the shipped defaults of the backbone and method it names, then
+    ``base`` (a mapping), then the YAML at ``path``, then the dotted overrides."""
     data: dict = merge_dicts({}, dict(base or {}))
     if path is not None:
         data = merge_dicts(data, read_yaml(path))
     apply_overrides(data, overrides)
+    # the method and backbone are known only once every layer is merged; their shipped files go
+    # underneath everything (re-merging what a caller already layered changes nothing)
+    data = merge_dicts(shipped_defaults(data), data)
     try:
         return from_dict(RunConfig, data)
     except ConfigError as exc:
         where = f"{path}: " if path is not None else ""
         raise ConfigError(f"{where}{exc}") from None
+
+
+def build_run_config(protocol: str, method: str = "ft", backbone: str = "minkloc3d",
+                     overrides: list[str] | None = None, config: str | Path | None = None, *,
+                     seed: int | None = None, device: str | None = None,
+                     precision: str | None = None, data_root: str | None = None) -> RunConfig:
+    """The run configuration exactly as ``lifelongpr run`` builds it.
+
+    Layers, each over the one before: the dataclass defaults, ``configs/backbones/<backbone>.yaml``,
+    ``configs/methods/<method>.yaml``, the experiment file ``config`` (a path or a shipped name such
+    as ``small``; its ``per_method.<method>`` section last), then ``seed`` / ``device`` /
+    ``precision`` / ``data_root``, then the dotted ``overrides`` (``["train.epochs=5"]``).
+    Unknown methods and backbones list the valid names; unknown keys name themselves.
+    """
+    from .models.registry import MODEL_NAMES
+    from .strategies import STRATEGIES
+
+    if method not in STRATEGIES:
+        raise ConfigError(f"method {method!r}: unknown method (valid: {', '.join(sorted(STRATEGIES))})")
+    if backbone not in MODEL_NAMES:
+        raise ConfigError(f"backbone {backbone!r}: unknown backbone (valid: {', '.join(MODEL_NAMES)})")
+    data: dict = {"model": {"backbone": backbone}, "method": {"name": method}}
+    data = merge_dicts(shipped_defaults(data), data)
+    if config:
+        config_path = resolve_config_file(str(config), "experiments")
+        extra = read_yaml(config_path)
+        # an experiment file may hold settings for only some methods under `per_method: {name: {...}}`
+        per_method = extra.pop("per_method", None) or {}
+        if not isinstance(per_method, dict):
+            raise ConfigError(f"{config_path}: per_method: expected a mapping of method name to settings")
+        unknown = sorted(set(per_method) - set(STRATEGIES))
+        if unknown:
+            raise ConfigError(f"{config_path}: per_method.{unknown[0]}: unknown method "
+                              f"(valid: {', '.join(sorted(STRATEGIES))})")
+        data = merge_dicts(data, extra)
+        data = merge_dicts(data, per_method.get(method) or {})
+    data["protocol"] = str(protocol)
+    if data_root:
+        data["data_root"] = str(data_root)
+    if seed is not None:
+        data["seed"] = seed
+    if device is not None:
+        data["device"] = device
+    if precision is not None:
+        data.setdefault("train", {})["precision"] = precision
+    cfg = load_config(None, overrides=overrides, base=data)
+    if cfg.method.get("name") != method or cfg.model.backbone != backbone:
+        raise ConfigError(f"method.name / model.backbone: set by the method and backbone arguments "
+                          f"({method}, {backbone}), not by overrides")
+    return cfg
 
 
 def merge_dicts(base: dict, update: Mapping[str, Any]) -> dict:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from ..config import RunConfig, load_config, merge_dicts, read_yaml, resolve_config_file
+from ..config import RunConfig, build_run_config
 
 
 def add_run_arguments(parser: argparse.ArgumentParser, method: bool = True) -> None:
@@ -16,7 +16,9 @@ def add_run_arguments(parser: argparse.ArgumentParser, method: bool = True) -> N
     if method:
         parser.add_argument("--method", default="ft", help="ft | incloud | ccl | joint | lifelongpr")
     parser.add_argument("--out", required=True, help="run directory")
-    parser.add_argument("--config", default=None, help="an extra YAML merged over the method's defaults")
+    parser.add_argument("--config", default=None,
+                        help="an experiment YAML merged over the method's defaults (a path, or a "
+                             "shipped name such as small)")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                         help="override any setting, e.g. --set train.epochs=5 (repeatable)")
     parser.add_argument("--seed", type=int, default=None)
@@ -33,37 +35,11 @@ def add_device_argument(parser: argparse.ArgumentParser, default: str | None = "
 
 
 def assemble_config(args: argparse.Namespace, method: str) -> RunConfig:
-    """Defaults < configs/backbones/<b>.yaml < configs/methods/<m>.yaml < --config (and its
-    ``per_method.<m>`` section) < flags < --set."""
-    from ..engine.runner import method_names
-    from ..errors import ConfigError
-    from ..models.registry import MODEL_NAMES
-
-    if method not in method_names():
-        raise ConfigError(f"--method {method!r}: unknown method (valid: {', '.join(method_names())})")
-    if args.backbone not in MODEL_NAMES:
-        raise ConfigError(f"--backbone {args.backbone!r}: unknown backbone (valid: {', '.join(MODEL_NAMES)})")
-    data: dict = {}
-    data = merge_dicts(data, read_yaml(resolve_config_file(args.backbone, "backbones")))
-    data = merge_dicts(data, read_yaml(resolve_config_file(method, "methods")))
-    if args.config:
-        extra = read_yaml(args.config)
-        # an experiment file may hold settings for only some methods under `per_method: {name: {...}}`
-        per_method = extra.pop("per_method", None) or {}
-        if not isinstance(per_method, dict):
-            raise ConfigError(f"{args.config}: per_method: expected a mapping of method name to settings")
-        data = merge_dicts(data, extra)
-        data = merge_dicts(data, per_method.get(method) or {})
-    data["protocol"] = args.protocol
-    if args.data_root:
-        data["data_root"] = args.data_root
-    if args.seed is not None:
-        data["seed"] = args.seed
-    if args.device is not None:
-        data["device"] = args.device
-    if args.precision is not None:
-        data.setdefault("train", {})["precision"] = args.precision
-    return load_config(None, overrides=args.overrides, base=data)
+    """The command line's run configuration: :func:`lifelongpr.config.build_run_config` with the
+    parsed flags (defaults < backbone YAML < method YAML < --config < flags < --set)."""
+    return build_run_config(args.protocol, method, args.backbone, overrides=args.overrides,
+                            config=args.config, seed=args.seed, device=args.device,
+                            precision=args.precision, data_root=args.data_root)
 
 
 def announce_finished(runner, out, what: str = "run") -> None:

@@ -23,6 +23,7 @@ from ..data.protocol import Protocol, check_protocol_data, load_protocol
 from ..errors import CheckpointError, ConfigError
 from .checkpoint import load_checkpoint, save_checkpoint
 from .devices import resolve_device, resolve_precision, set_deterministic
+from .plan import plan_summary, training_plan
 from .trainer import Trainer, derive_seed
 
 RESULTS_FILE = "results.json"
@@ -107,6 +108,7 @@ class LifelongRun:
         self.precision = resolve_precision(cfg.train.precision, self.device)
         self.strategy = create_strategy(cfg)
         self.config_dict = to_dict(cfg)
+        self.plan = training_plan(cfg, self.protocol.names, self.protocol.name, self.strategy)
 
     # ------------------------------------------------------------------------------------------
 
@@ -158,6 +160,8 @@ class LifelongRun:
             torch.set_num_threads(self.cfg.threads)
         set_deterministic(self.device, self.cfg.deterministic)
         state = load_checkpoint(self.out / CHECKPOINT_FILE) if status == "unfinished" else None
+        if self.progress:
+            tqdm.write(plan_summary(self.plan))
         return self._run(state)
 
     # ------------------------------------------------------------------------------------------
@@ -178,7 +182,8 @@ class LifelongRun:
         memory = ReplayMemory(k_total=cfg.memory.k_total)
         mcfg = cfg.memory
         policy = SelectionPolicy(select=mcfg.select, forget=mcfg.forget, infoq=mcfg.infoq, tau=mcfg.tau,
-                                 alpha=mcfg.alpha, gamma=mcfg.gamma, eps=mcfg.eps, d_thr=mcfg.d_thr)
+                                 alpha=mcfg.alpha, gamma=mcfg.gamma, eps=mcfg.eps, d_thr=mcfg.d_thr,
+                                 diversity=mcfg.diversity)
         prompt_cfg = self._prompt_cfg()
         # (a run resumed past its first stage no longer needs the base model's file)
         base_state = (self._load_base_model(model)
@@ -329,6 +334,7 @@ class LifelongRun:
             "stages": stages,
             "seconds": float(sum(s["seconds"] for s in stages)),
             "precision": self.precision,
+            "plan": self.plan,
             "config": self.config_dict,
         }
         write_json_atomic(self.out / RESULTS_FILE, results)
@@ -384,8 +390,6 @@ class LifelongRun:
 
     def _memory_features(self, model, describe, tuples) -> np.ndarray:
         """The current model's L2-normalised descriptors of the environment's training submaps."""
-        if self.cfg.memory.features == "position":
-            return np.asarray([t.position for t in tuples], dtype=np.float64)
         features = describe([t.path for t in tuples], "memory features").astype(np.float64)
         norms = np.linalg.norm(features, axis=1, keepdims=True)
         return features / np.maximum(norms, 1e-12)

@@ -41,12 +41,29 @@ def set_phase_trainable(model: torch.nn.Module, phase: Phase) -> None:
         prompt.train(train_prompt)
 
 
-def build_optimizer(params: list[torch.nn.Parameter], phase: Phase) -> torch.optim.Optimizer:
+def parameter_groups(model: torch.nn.Module, extra: list[torch.nn.Parameter], phase: Phase) -> list[dict]:
+    """The optimiser's parameter groups of a phase: everything it trains at ``phase.lr``, or, where
+    ``phase.lr`` gives a rate per group, the prompt module at ``lr["prompt"]`` and the rest (the
+    backbone and a strategy's own heads) at ``lr["backbone"]``."""
+    trainable = [p for p in model.parameters() if p.requires_grad] + list(extra)
+    if not trainable:
+        raise ValueError(f"phase {phase.name}: nothing to train")
+    if not isinstance(phase.lr, dict):
+        return [{"params": trainable, "lr": phase.lr}]
+    if set(phase.lr) != {"prompt", "backbone"}:
+        raise ValueError(f"phase {phase.name}: per-group rates must name prompt and backbone, got {sorted(phase.lr)}")
+    prompt = getattr(model, "prompt", None)
+    prompt_ids = {id(p) for p in prompt.parameters()} if prompt is not None else set()
+    groups = [{"params": [p for p in trainable if id(p) in prompt_ids], "lr": phase.lr["prompt"]},
+              {"params": [p for p in trainable if id(p) not in prompt_ids], "lr": phase.lr["backbone"]}]
+    return [g for g in groups if g["params"]]
+
+
+def build_optimizer(groups: list[dict], phase: Phase) -> torch.optim.Optimizer:
     if phase.optimizer == "adam":
-        return torch.optim.Adam(params, lr=phase.lr, weight_decay=phase.weight_decay)
+        return torch.optim.Adam(groups, weight_decay=phase.weight_decay)
     if phase.optimizer == "sgd":
-        return torch.optim.SGD(params, lr=phase.lr, momentum=phase.momentum,
-                               weight_decay=phase.weight_decay)
+        return torch.optim.SGD(groups, momentum=phase.momentum, weight_decay=phase.weight_decay)
     raise ValueError(f"phase {phase.name}: unknown optimiser {phase.optimizer!r}")
 
 
@@ -99,11 +116,9 @@ class Trainer:
 
         model = ctx.model
         set_phase_trainable(model, phase)
-        params = [p for p in model.parameters() if p.requires_grad]
-        params += strategy.extra_trainable(phase)
-        if not params:
-            raise ValueError(f"phase {phase.name}: nothing to train")
-        optimizer = build_optimizer(params, phase)
+        groups = parameter_groups(model, strategy.extra_trainable(phase), phase)
+        params = [p for g in groups for p in g["params"]]
+        optimizer = build_optimizer(groups, phase)
         scheduler = torch.optim.lr_scheduler.MultiStepLR(optimizer, milestones=phase.milestones,
                                                          gamma=phase.lr_gamma)
         expansion = BatchExpansion(initial=self.cfg.batch_size, limit=self.cfg.batch_size_limit,

@@ -197,6 +197,7 @@ def greedy_forget(positions, features, k: int, alpha: float, d_thr: float = 1000
 # --------------------------------------------------------------------------------------------------
 
 _MODES = ("random", "greedy")
+_DIVERSITY = ("spatial+feature", "spatial")
 
 #: Paper Table 4 rows: (select, forget, infoq allocation, prompt module).  Row (f) is (e) plus the
 #: prompt module, which is not a memory setting (the strategy reads ``ABLATION_ROWS[row][3]``).
@@ -217,20 +218,30 @@ class SelectionPolicy:
     ``select`` / ``forget``: ``"random"`` (uniform without replacement) or ``"greedy"``
     (:func:`greedy_select` / :func:`greedy_forget`).  ``infoq``: allocate the quotas by Eq. 5 with
     InfoQ (``gamma``, ``eps``) and temperature ``tau``; off means equal shares (largest remainder).
-    ``alpha`` is the candidate ratio of Eq. 9 (|R| = alpha |D| / k; the paper does not publish its
-    value: 1.0 means that over the k steps about |D| candidates are examined in total).
+    ``alpha`` is the candidate ratio of Eq. 9, |R| = alpha |D| / k. The paper does not publish its
+    value. Eq. 9 is the stochastic greedy of Mirzasoleiman et al. (2015), whose sample size
+    (|D| / k) ln(1 / e) keeps the (1 - 1/e - e) guarantee of the full greedy: alpha = 4 is
+    e = e^-4 = 0.018, within 2% of the full greedy's bound, at 0.45 s for 256 of Oxford's 21,711
+    submaps (``benchmarks/bench_selection.py``; alpha 1 would be e = 0.37).
+
+    ``diversity``: ``"spatial+feature"`` is Eq. 7's score; ``"spatial"`` keeps its spatial term alone
+    (the feature term is computed on one constant feature, so it is 0 for every pair), which measures
+    what the descriptors add to the selection. InfoQ always uses the descriptors.
     """
 
     select: str = "greedy"
     forget: str = "greedy"
     infoq: bool = True
     tau: float = 4.0
-    alpha: float = 1.0
+    alpha: float = 4.0
     gamma: float = 0.2
     eps: float = 1e-6
     d_thr: float = 1000.0
+    diversity: str = "spatial+feature"
 
     def __post_init__(self):
+        if self.diversity not in _DIVERSITY:
+            raise LifelongPRError(f"policy.diversity must be one of {_DIVERSITY}, got {self.diversity!r}")
         if self.select not in _MODES:
             raise LifelongPRError(f"policy.select must be one of {_MODES}, got {self.select!r}")
         if self.forget not in _MODES:
@@ -268,7 +279,8 @@ class SelectionPolicy:
             return np.zeros(0, dtype=np.int64)
         if self.select == "random":
             return np.sort(rng.choice(n, size=k, replace=False)).astype(np.int64)
-        return greedy_select(positions, features, k, self.alpha, self.d_thr, seed=rng)
+        return greedy_select(positions, self._diversity_features(features, n), k, self.alpha,
+                             self.d_thr, seed=rng)
 
     def keep(self, positions, features, k: int, rng: np.random.Generator) -> np.ndarray:
         """Sorted indices of the stored samples to keep (``k`` of them), by the ``forget`` rule."""
@@ -281,7 +293,12 @@ class SelectionPolicy:
             return np.zeros(0, dtype=np.int64)
         if self.forget == "random":
             return np.sort(rng.choice(n, size=k, replace=False)).astype(np.int64)
-        return greedy_forget(positions, features, k, self.alpha, self.d_thr, seed=rng)
+        return greedy_forget(positions, self._diversity_features(features, n), k, self.alpha,
+                             self.d_thr, seed=rng)
+
+    def _diversity_features(self, features, n: int):
+        """The features the diversity score sees: one constant feature for the spatial term alone."""
+        return np.ones((n, 1)) if self.diversity == "spatial" else features
 
     def to_dict(self) -> dict:
         return {f.name: getattr(self, f.name) for f in fields(self)}

@@ -22,11 +22,16 @@ from ..errors import ConfigError
 
 @dataclass
 class Phase:
-    """One optimisation phase of a stage (two-stage training has two)."""
+    """One optimisation phase of a stage (two-stage training has two).
+
+    ``lr`` is one rate, or a rate per parameter group (``{"prompt": 1e-3, "backbone": 2e-4}``:
+    the prompt module, and everything else the phase trains). ``keys`` names the configuration
+    keys the epochs and milestones came from, so that an impossible schedule names them.
+    """
 
     name: str
     epochs: int
-    lr: float
+    lr: float | dict[str, float]
     weight_decay: float = 0.0
     milestones: list[int] = field(default_factory=list)
     lr_gamma: float = 0.1
@@ -35,6 +40,47 @@ class Phase:
     # Which parameters train; everything else is frozen *and* put in eval mode (no BatchNorm drift).
     trainable: str = "all"  # all | backbone | prompt
     use_prompt: bool = False
+    keys: dict[str, str] = field(default_factory=dict)
+
+    def to_plan(self) -> dict:
+        """The phase as ``lifelongpr plan`` prints it."""
+        plan = {"name": self.name, "epochs": self.epochs,
+                "lr": dict(self.lr) if isinstance(self.lr, dict) else self.lr,
+                "milestones": list(self.milestones), "lr_gamma": self.lr_gamma,
+                "weight_decay": self.weight_decay, "optimizer": self.optimizer,
+                "trainable": self.trainable, "use_prompt": self.use_prompt}
+        if self.optimizer == "sgd":
+            plan["momentum"] = self.momentum
+        return plan
+
+
+def scaled_schedule(epochs: int, milestones: list[int], scale: float) -> tuple[int, list[int]]:
+    """``(epochs, milestones)`` scaled by ``train.epoch_scale``: at least one epoch, and each
+    milestone at the same fraction of the phase (rounded; kept inside ``1 .. epochs - 1``, and
+    dropped when the scaled phase is too short to hold it)."""
+    if scale == 1.0:
+        return int(epochs), [int(m) for m in milestones]
+    scaled = max(1, int(round(epochs * scale)))
+    out: list[int] = []
+    for m in milestones:
+        value = min(max(1, int(round(m * scaled / epochs))), scaled - 1)
+        if value >= 1 and value not in out:
+            out.append(value)
+    return scaled, out
+
+
+def check_schedule(epochs: int, milestones: list[int], epochs_key: str, milestones_key: str) -> None:
+    """An impossible schedule is an error naming its keys: no epoch in a phase that must train,
+    a milestone outside the phase, or milestones out of order."""
+    if isinstance(epochs, bool) or not isinstance(epochs, int) or epochs < 1:
+        raise ConfigError(f"{epochs_key}: a phase that trains needs at least 1 epoch, got {epochs!r}")
+    for m in milestones:
+        if not 1 <= m < epochs:
+            raise ConfigError(f"{milestones_key}: milestone {m} is outside the phase's epochs "
+                              f"(expected 1 .. {epochs - 1}, as {epochs_key} = {epochs}; set "
+                              f"{milestones_key} with it, [] for no drop)")
+    if list(milestones) != sorted(set(milestones)):
+        raise ConfigError(f"{milestones_key}: expected increasing milestones, got {list(milestones)}")
 
 
 @dataclass
@@ -86,19 +132,43 @@ class Strategy:
 
     # ---- hooks -----------------------------------------------------------------------------
 
-    def stage_schedule(self, stage: int) -> tuple[int, list[int]]:
-        """(epochs, lr milestones) of a plain training stage: the first stage may train longer."""
+    def schedule(self, epochs: int, milestones: list[int] | None, epochs_key: str,
+                 milestones_key: str) -> tuple[int, list[int], dict[str, str]]:
+        """A phase's ``(epochs, milestones, keys)``: checked as configured (naming the keys), then
+        scaled by ``train.epoch_scale``."""
+        milestones = list(milestones or [])
+        check_schedule(epochs, milestones, epochs_key, milestones_key)
+        scale = self.train_cfg.epoch_scale
+        if not scale > 0:
+            raise ConfigError(f"train.epoch_scale: expected a number > 0, got {scale}")
+        epochs, milestones = scaled_schedule(epochs, milestones, scale)
+        return epochs, milestones, {"epochs": epochs_key, "milestones": milestones_key}
+
+    def stage_schedule(self, stage: int) -> tuple[int, list[int], dict[str, str]]:
+        """(epochs, lr milestones, keys) of a plain training stage: the first stage may train
+        longer (``train.first_stage_*``)."""
         cfg = self.train_cfg
         if stage == 0 and cfg.first_stage_epochs > 0:
             milestones = cfg.first_stage_milestones
-            return cfg.first_stage_epochs, list(cfg.milestones if milestones is None else milestones)
-        return cfg.epochs, list(cfg.milestones)
+            if milestones is None:
+                return self.schedule(cfg.first_stage_epochs, cfg.milestones, "train.first_stage_epochs",
+                                     "train.milestones")
+            return self.schedule(cfg.first_stage_epochs, milestones, "train.first_stage_epochs",
+                                 "train.first_stage_milestones")
+        return self.schedule(cfg.epochs, cfg.milestones, "train.epochs", "train.milestones")
 
     def phases(self, stage: int) -> list[Phase]:
+        """The phases of stage ``stage``. Default (FT, InCloud, Joint, and every method's plain
+        first stage): one phase of the ``train`` settings, Adam; InCloud's release trains every
+        step so (``config/default.yaml``: 60 epochs, lr 1e-3, weight decay 1e-3, x0.1 at 30)."""
         cfg = self.train_cfg
-        epochs, milestones = self.stage_schedule(stage)
+        epochs, milestones, keys = self.stage_schedule(stage)
         return [Phase(name="train", epochs=epochs, lr=cfg.lr, weight_decay=cfg.weight_decay,
-                      milestones=milestones, lr_gamma=cfg.lr_gamma)]
+                      milestones=milestones, lr_gamma=cfg.lr_gamma, keys=keys)]
+
+    def plan(self, stage: int) -> list[dict]:
+        """The phases of a stage as ``lifelongpr plan`` prints them."""
+        return [phase.to_plan() for phase in self.phases(stage)]
 
     def extra_modules(self) -> dict[str, nn.Module]:
         """Modules the strategy owns besides the model (CCL's heads); saved in checkpoints."""

@@ -1,21 +1,33 @@
-"""CCL (Cui et al. 2023): continual contrastive learning for place recognition.
+"""CCL (Cui and Chen 2023): continual contrastive learning for place recognition, as its release trains it.
+
+Checked against the release (cloudcjf/CCL, ``training/trainer_continual.py``, ``losses/inc_loss.py``,
+``config/default.yaml``) and REFERENCE.md section 2:
 
 - A projection head (Linear 256-256 no bias, BN, ReLU, Linear 256-128) on the descriptor, and a
-  momentum key encoder (model + head, m = 0.99).
-- A bank holding one 128-d key per training sample (new and replayed), filled by the key encoder
-  when a phase starts, and refreshed with every batch's keys.
-- InfoNCE (T = 0.07): the query's positive is the key of its paired cloud, its negatives K random
-  bank entries outside its non-negatives (K = 10000 in the first stage, 1000 later). No triplet loss.
+  momentum key encoder (model + head, m = 0.99, updated before each batch's keys are computed).
+- A bank holding one L2-normalised 128-d key per sample of the *current* environment (the release's
+  ``queue_pcd``, sized ``len(dataset.queries)``; replayed samples have no entry), filled by the key
+  encoder when a phase starts; after every batch the entries of its new samples are replaced by
+  their keys.
+- InfoNCE (T = 0.07) on the new samples only: the query's positive is the key of its paired cloud,
+  its negatives K random bank entries outside its non-negatives (K = 10000 in the first stage, 1000
+  later; fewer when the bank holds fewer). No triplet loss.
 - Continual stages draw as many replayed samples as new ones per batch and add the
   similarity-distribution distillation KL(softmax(S_old / 0.1) || softmax(S_new / 0.1)) on the
-  replayed samples, weighted by lambda * w(epoch), against the frozen previous model.
-- Its own optimiser: SGD lr 0.03, momentum 0.9, weight decay 1e-3. Evaluation uses the 256-d
-  descriptor (the heads are training-only).
+  replayed samples' normalised 128-d projections, the teacher being the frozen previous model *with
+  its head*, weighted by lambda * w(epoch) (lambda 1, w over the stage's epochs). Self-similarity
+  is excluded from each softmax (the release multiplies it by 0, which leaves a logit of 0 in).
+- Its own optimiser, SGD momentum 0.9, weight decay 1e-3: the first stage lr 0.03 for 200 epochs,
+  x0.1 at 120 and 160 (``train.moco``); later stages lr 0.003 for 60 epochs, no drop
+  (``train.continual``). The release's file also holds the batch size 32 (ours: ``train.batch_size``,
+  without expansion). Evaluation uses the 256-d descriptor (the heads are training-only).
+- The teacher is kept in eval mode (the release leaves it in train mode: REFERENCE.md section 4).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import copy
+from dataclasses import dataclass, field
 
 import torch
 
@@ -34,7 +46,7 @@ class _QueryEncoder(torch.nn.Module):
 
     def forward(self, clouds: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         descriptors = self.model(clouds)
-        return descriptors, self.head(descriptors)
+        return descriptors, self.head(descriptors.float())
 
 
 class CCL(Strategy):
@@ -53,7 +65,12 @@ class CCL(Strategy):
         kd_temperature: float = 0.1
         lambda_kd: float = 1.0
         relaxation: bool = True
-        lr: float = 0.03
+        first_epochs: int = 200
+        first_milestones: list[int] = field(default_factory=lambda: [120, 160])
+        first_lr: float = 0.03
+        epochs: int = 60
+        milestones: list[int] = field(default_factory=list)
+        lr: float = 0.003
         sgd_momentum: float = 0.9
         weight_decay: float = 1e-3
         projection_dim: int = 128
@@ -66,12 +83,25 @@ class CCL(Strategy):
         self._loaded: dict = {}
         self._training_set = None
         self._bank_mask_cache: dict[int, torch.Tensor] = {}
+        self._num_new = 0
+        # the head as the stage started (the teacher's), kept so a resumed stage rebuilds the same teacher
+        self._teacher_head: dict | None = None
+        self._teacher_stage = -1
+        for stage in (0, 1):
+            self.phases(stage)
 
     def phases(self, stage: int) -> list[Phase]:
         cfg, p = self.train_cfg, self.params
-        epochs, milestones = self.stage_schedule(stage)
-        return [Phase("train", epochs, p.lr, p.weight_decay, milestones, cfg.lr_gamma,
-                      optimizer="sgd", momentum=p.sgd_momentum)]
+        if stage == 0:
+            epochs, milestones, keys = self.schedule(p.first_epochs, p.first_milestones,
+                                                     "method.first_epochs", "method.first_milestones")
+            lr = p.first_lr
+        else:
+            epochs, milestones, keys = self.schedule(p.epochs, p.milestones, "method.epochs",
+                                                     "method.milestones")
+            lr = p.lr
+        return [Phase("train", epochs, lr, p.weight_decay, milestones, cfg.lr_gamma,
+                      optimizer="sgd", momentum=p.sgd_momentum, keys=keys)]
 
     def uses_batch_expansion(self) -> bool:
         return False  # no triplet loss, so no active-triplet fraction to grow the batch on
@@ -87,6 +117,13 @@ class CCL(Strategy):
     def extra_trainable(self, phase: Phase) -> list[torch.nn.Parameter]:
         return list(self.head.parameters())
 
+    def state_dict(self) -> dict:
+        state = super().state_dict()
+        if self._teacher_head is not None:
+            state["teacher_head"] = self._teacher_head
+            state["teacher_stage"] = self._teacher_stage
+        return state
+
     def load_state_dict(self, state: dict) -> None:
         # The key encoder and bank are built when a phase starts; keep their state until then.
         self._loaded = dict(state)
@@ -97,8 +134,16 @@ class CCL(Strategy):
         self.head.to(ctx.device)
         self.key_encoder = None
         self.bank = None
+        self._teacher_head, self._teacher_stage = None, -1
         if ctx.stage > 0:
-            ctx.teacher = self.make_teacher(ctx.model)
+            # the previous model with its head: the release distils the projections. Resumed
+            # inside this stage, the head has already moved on: the teacher's is the stored one.
+            head = copy.deepcopy(self.head)
+            if self._loaded.get("teacher_stage") == ctx.stage:
+                head.load_state_dict(self._loaded["teacher_head"])
+            self._teacher_head = {k: v.detach().clone() for k, v in head.state_dict().items()}
+            self._teacher_stage = ctx.stage
+            ctx.teacher = self.make_teacher(_QueryEncoder(ctx.model, head))
 
     def before_phase(self, ctx: StageContext, phase: Phase, training_set) -> None:
         self.head.train()
@@ -107,7 +152,13 @@ class CCL(Strategy):
         self.key_encoder.train()  # batch statistics, as MoCo's key encoder
         self._training_set = training_set
         self._bank_mask_cache = {}
-        self.bank = KeyBank(training_set.num_samples, dim=self.params.projection_dim,
+        # the bank covers the current environment's samples: the sources before the replayed one
+        replayed = [s.is_replay for s in training_set.sources]
+        first_replay = replayed.index(True) if True in replayed else len(replayed)
+        if not all(replayed[first_replay:]):
+            raise ValueError("CCL: the replayed source must come after the new ones")
+        self._num_new = int(training_set.offsets[first_replay])
+        self.bank = KeyBank(self._num_new, dim=self.params.projection_dim,
                             generator=torch.Generator().manual_seed(ctx.stage)).to(ctx.device)
         if "key_encoder" in self._loaded and "bank" in self._loaded:
             self.key_encoder.load_state_dict(self._loaded["key_encoder"])
@@ -122,6 +173,8 @@ class CCL(Strategy):
         """Keys of every training sample from the key encoder, before the first batch."""
         batch_size = max(1, self.train_cfg.eval_batch_size)
         for s, dataset in enumerate(training_set.datasets):
+            if training_set.sources[s].is_replay:
+                continue
             for start in range(0, len(dataset), batch_size):
                 idx = list(range(start, min(start + batch_size, len(dataset))))
                 clouds = torch.stack([dataset[i] for i in idx]).to(ctx.device)
@@ -137,33 +190,41 @@ class CCL(Strategy):
         for sid in sample_ids.tolist():
             row = self._bank_mask_cache.get(sid)
             if row is None:
-                row = self._training_set.negative_bank_mask([sid])[0]
+                row = self._training_set.negative_bank_mask([sid])[0, :self._num_new]
                 self._bank_mask_cache[sid] = row
             rows.append(row)
         return torch.stack(rows)
 
     def batch_loss(self, ctx: StageContext, phase: Phase, batch, epoch: int):
         p = self.params
-        descriptors = ctx.model(batch.clouds, use_prompt=phase.use_prompt)
-        queries = self.head(descriptors.float())
+        new, replay = ~batch.is_replay, batch.is_replay
+        # new and replayed samples go through the encoder separately, as the release's queries and
+        # memories do: BatchNorm statistics of one never mix into the other's loss
+        projections = self.head(ctx.model(batch.clouds[new], use_prompt=phase.use_prompt).float())
         with torch.no_grad():
-            _, keys = self.key_encoder(batch.clouds)
+            _, keys = self.key_encoder(batch.clouds[new])
             keys = keys.float()
-        positive_keys = keys[batch.pair_index]
+        # each new row's partner among the new rows (a pair is new or replayed as a whole)
+        new_rows = torch.nonzero(new).reshape(-1)
+        slot = torch.full((new.numel(),), -1, dtype=torch.int64, device=new.device)
+        slot[new_rows] = torch.arange(new_rows.numel(), device=new.device)
+        positive_keys = keys[slot[batch.pair_index[new_rows]]]
         k = p.negatives_first if ctx.stage == 0 else p.negatives_later
         generator = torch.Generator().manual_seed(int(torch.randint(0, 2**31 - 1, (1,))))
-        mask = self._negative_mask(batch.sample_ids.cpu()).to(queries.device)
-        loss, stats = info_nce(queries, positive_keys, self.bank.keys, mask, temperature=p.temperature,
-                               num_negatives=k, generator=generator)
+        new_ids = batch.sample_ids[new_rows.to(batch.sample_ids.device)].cpu()
+        mask = self._negative_mask(new_ids).to(projections.device)
+        loss, stats = info_nce(projections, positive_keys, self.bank.keys, mask,
+                               temperature=p.temperature, num_negatives=k, generator=generator)
         stats = {key: float(v) for key, v in stats.items() if isinstance(v, (int, float, torch.Tensor))
                  and (not isinstance(v, torch.Tensor) or v.numel() == 1)}
         stats["infonce"] = float(loss.detach())
-        self._pending_keys = (batch.sample_ids, keys)
-        replay = batch.is_replay
+        self._pending_keys = (new_ids, keys)
         if ctx.teacher is not None and p.lambda_kd > 0 and int(replay.sum()) >= 3:
+            replayed = batch.clouds[replay]
+            current = self.head(ctx.model(replayed, use_prompt=phase.use_prompt).float())
             with torch.no_grad():
-                old = ctx.teacher(batch.clouds[replay], use_prompt=False).float()
-            kd = similarity_distillation(descriptors[replay].float(), old, temperature=p.kd_temperature)
+                _, old = ctx.teacher(replayed)
+            kd = similarity_distillation(current, old.float(), temperature=p.kd_temperature)
             weight = p.lambda_kd * (relaxation_weight(epoch, phase.epochs) if p.relaxation else 1.0)
             loss = loss + weight * kd
             stats["kd"] = float(kd.detach())

@@ -1,13 +1,27 @@
 """LifelongPR: diverse InfoQ-allocated replay, a prompt module and two-stage training.
 
-- Stage 0 (the first environment): plain training, no prompt.
-- Each later stage (``training_strategy: two-stage``): phase 1 trains the prompt only, the backbone
-  frozen in eval mode (Adam 1e-3); phase 2 trains the backbone only, the prompt frozen in eval mode
-  (Adam 2e-4). Both minimise the same loss: the triplet loss on the whole batch plus the
-  structure-aware distillation (lambda * w(epoch), as InCloud) on the replayed half of each batch,
-  against the frozen previous model run without its prompt (as the published runs do).
-- ``one-stage`` trains prompt and backbone together; ``prompt-only`` keeps the backbone frozen after
-  the first stage (the paper's Table 5). ``prompt: false`` drops the prompt module (Table 4 rows).
+The recipe (paper, "Implementation details"; REFERENCE.md section 2), as ``lifelongpr plan`` shows it:
+
+- Stage 0 (the first environment): plain training, no prompt: the shared ``train`` settings,
+  Adam 1e-3, weight decay 1e-3, 60 epochs, x0.1 at 30.
+- Each later stage, ``training_strategy: two-stage``: phase 1 trains the prompt only, the backbone
+  frozen in eval mode, Adam 1e-3, 40 epochs; phase 2 trains the backbone only, the prompt frozen in
+  eval mode, Adam 2e-4, 40 epochs; x0.1 at epoch 20 in each. Both minimise the same loss: the
+  triplet loss on the whole batch plus InCloud's structure-aware distillation (lambda * w(epoch))
+  on the replayed half of each batch, against the frozen previous model run without its prompt
+  (as the release does; ``teacher_prompt: true`` runs the teacher with its prompt).
+- ``prompt: false`` (Table 4 rows a-e, Table 6): one phase, Adam 1e-3, 40 epochs, x0.1 at 20 (the
+  paper's "40 epochs on each training set" at "an initial learning rate of 1e-3").
+- ``one-stage`` (Table 5): one phase of 40 epochs, prompt and backbone together, each at its
+  two-stage rate (1e-3 and 2e-4) as two parameter groups. The paper gives no rate for it; the
+  release trains every parameter at 1e-3 there (``optimizer1`` in its ``config/default.yaml``),
+  which mixes a learning-rate effect into the one-stage / two-stage comparison.
+- ``prompt-only`` keeps the backbone frozen after the first stage: only phase 1.
+- Weight decay 1e-3 in every phase: the paper gives none, the release sets 1e-3 in both phases.
+- w(epoch) restarts with each phase and runs over that phase's epochs (the release calls its
+  ``adjust_weight(epoch)`` with the epoch of the phase; its schedule is sized for the 60-epoch
+  optimiser, so its w ends each 40-epoch phase at 0.17 instead of 0.007: InCloud's rule, which the
+  paper cites, sizes it to the epochs trained).
 - Inference uses the prompt.
 
 The replay selection itself (InfoQ allocation, greedy selection and forgetting) is the replay
@@ -39,49 +53,52 @@ class LifelongPR(Strategy):
         relaxation: bool = True
         prompt: bool = True
         training_strategy: typing.Literal["two-stage", "one-stage", "prompt-only"] = "two-stage"
-        prompt_epochs: typing.Optional[int] = None  # None: train.epochs
-        backbone_epochs: typing.Optional[int] = None  # None: train.epochs
+        prompt_epochs: int = 40  # two-stage phase 1, prompt-only
+        backbone_epochs: int = 40  # two-stage phase 2
+        epochs: int = 40  # the one phase of `prompt: false` and of one-stage
         prompt_lr: float = 1e-3
         backbone_lr: float = 2e-4
-        prompt_weight_decay: float = 0.0
+        lr: float = 1e-3  # `prompt: false`
+        weight_decay: float = 1e-3
         milestones: typing.Optional[list[int]] = None  # None: the midpoint of each phase
         num_prompts: int = 64
         prompt_width: int = 8
+        teacher_prompt: bool = False
 
     def __init__(self, params: dict, train_cfg) -> None:
         super().__init__(params, train_cfg)
         p = self.params
-        for key in ("prompt_epochs", "backbone_epochs"):
-            value = getattr(p, key)
-            if value is not None and value < 0:
-                raise ConfigError(f"method.{key}: expected a non-negative integer, got {value}")
         if not p.prompt and p.training_strategy != "two-stage":
             raise ConfigError("method.training_strategy: one-stage / prompt-only need method.prompt=true")
+        for stage in (0, 1):  # every later stage has the same phases: check them once, now
+            self.phases(stage)
 
-    def _milestones(self, epochs: int) -> list[int]:
-        if self.params.milestones is not None:
-            return list(self.params.milestones)
-        return [max(1, epochs // 2)] if epochs > 1 else []
+    def _phase(self, name: str, epochs_key: str, lr, **kwargs) -> Phase:
+        p = self.params
+        epochs = getattr(p, epochs_key)
+        if p.milestones is None:
+            milestones, milestones_key = ([epochs // 2] if epochs > 1 else []), f"method.{epochs_key}"
+        else:
+            milestones, milestones_key = p.milestones, "method.milestones"
+        epochs, milestones, keys = self.schedule(epochs, milestones, f"method.{epochs_key}", milestones_key)
+        return Phase(name, epochs, lr, p.weight_decay, milestones, self.train_cfg.lr_gamma, keys=keys,
+                     **kwargs)
 
     def phases(self, stage: int) -> list[Phase]:
-        cfg, p = self.train_cfg, self.params
+        p = self.params
         if stage == 0:
             return super().phases(stage)
-        prompt_epochs = cfg.epochs if p.prompt_epochs is None else p.prompt_epochs
-        backbone_epochs = cfg.epochs if p.backbone_epochs is None else p.backbone_epochs
-        backbone = Phase("backbone", backbone_epochs, p.backbone_lr, cfg.weight_decay,
-                         self._milestones(backbone_epochs), cfg.lr_gamma, trainable="backbone",
-                         use_prompt=p.prompt)
         if not p.prompt:
-            return [backbone]
-        prompt = Phase("prompt", prompt_epochs, p.prompt_lr, p.prompt_weight_decay,
-                       self._milestones(prompt_epochs), cfg.lr_gamma, trainable="prompt", use_prompt=True)
-        if p.training_strategy == "two-stage":
-            return [prompt, backbone]
+            return [self._phase("train", "epochs", p.lr, trainable="all", use_prompt=False)]
+        if p.training_strategy == "one-stage":
+            return [self._phase("joint", "epochs", {"prompt": p.prompt_lr, "backbone": p.backbone_lr},
+                                trainable="all", use_prompt=True)]
+        prompt = self._phase("prompt", "prompt_epochs", p.prompt_lr, trainable="prompt", use_prompt=True)
         if p.training_strategy == "prompt-only":
             return [prompt]
-        return [Phase("joint", backbone_epochs, p.backbone_lr, cfg.weight_decay,
-                      self._milestones(backbone_epochs), cfg.lr_gamma, trainable="all", use_prompt=True)]
+        backbone = self._phase("backbone", "backbone_epochs", p.backbone_lr, trainable="backbone",
+                               use_prompt=True)
+        return [prompt, backbone]
 
     def before_stage(self, ctx: StageContext) -> None:
         if ctx.stage == 0:
@@ -96,7 +113,7 @@ class LifelongPR(Strategy):
         replay = batch.is_replay
         if ctx.teacher is not None and self.params.lambda_kd > 0 and int(replay.sum()) >= 3:
             with torch.no_grad():
-                old = ctx.teacher(batch.clouds[replay], use_prompt=False)
+                old = ctx.teacher(batch.clouds[replay], use_prompt=self.params.teacher_prompt)
             kd = structure_distillation(embeddings[replay].float(), old.float())
             weight = self.params.lambda_kd * (
                 relaxation_weight(epoch, phase.epochs) if self.params.relaxation else 1.0)

@@ -1,6 +1,9 @@
-# CCL (Cui et al. 2023): projection head + momentum key encoder + per-sample key bank, InfoNCE
-# (T 0.07, K negatives outside the non-negatives), no triplet loss; replay (as many replayed samples
-# as new ones) with similarity-distribution distillation on the replayed part. SGD lr 0.03.
+# CCL (Cui and Chen 2023) as its release trains it: projection head + momentum key encoder + a bank of
+# one key per sample of the current environment, InfoNCE (T 0.07, K negatives outside the
+# non-negatives) on the new samples, no triplet loss; replay (as many replayed samples as new ones)
+# with similarity-distribution distillation of the normalised projections on the replayed part.
+# SGD momentum 0.9, weight decay 1e-3: first stage lr 0.03, 200 epochs, x0.1 at 120 and 160; later
+# stages lr 0.003, 60 epochs, no drop (the release's config/default.yaml, train.moco / train.continual).
 method:
   name: ccl
   temperature: 0.07
@@ -10,7 +13,12 @@ method:
   kd_temperature: 0.1
   lambda_kd: 1.0
   relaxation: true
-  lr: 0.03
+  first_epochs: 200
+  first_milestones: [120, 160]
+  first_lr: 0.03
+  epochs: 60
+  milestones: []
+  lr: 0.003
   sgd_momentum: 0.9
   weight_decay: 0.001
 memory:

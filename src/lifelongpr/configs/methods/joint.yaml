@@ -1,3 +1,3 @@
-# Joint: trains on the union of all environments seen so far (the upper bound).
+# Joint: trains on the union of all environments seen so far (the upper bound), each stage as FT's.
 method:
   name: joint

@@ -1,0 +1,33 @@
+"""``lifelongpr plan``: the whole training plan of a run as JSON on stdout; writes nothing.
+
+Built by the same code as ``lifelongpr run`` (configuration layers, then the strategy's phases), and
+needs only the protocol YAML, not its data.
+"""
+
+from __future__ import annotations
+
+import json
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("--protocol", required=True,
+                        help="protocol YAML (a path, or a shipped name such as seq1)")
+    parser.add_argument("--method", default="ft", help="ft | incloud | ccl | joint | lifelongpr")
+    parser.add_argument("--backbone", default="minkloc3d", help="pointnetvlad | minkloc3d | patchaugnet")
+    parser.add_argument("--config", default=None,
+                        help="an experiment YAML merged over the method's defaults (a path, or a "
+                             "shipped name such as small)")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                        help="override any setting, e.g. --set train.epoch_scale=0.1 (repeatable)")
+
+
+def run(args) -> int:
+    from ..config import build_run_config
+    from ..data.protocol import load_protocol
+    from ..engine.plan import training_plan
+
+    cfg = build_run_config(args.protocol, args.method, args.backbone, overrides=args.overrides,
+                           config=args.config)
+    protocol = load_protocol(cfg.protocol, cfg.data_root or None)
+    print(json.dumps(training_plan(cfg, protocol.names, protocol.name), indent=2))
+    return 0
