@@ -87,4 +87,4 @@ def test_release_schedule_first_and_later_stages():
     (first,) = strategy.phases(0)
     (later,) = strategy.phases(1)
     assert (first.epochs, first.lr, first.milestones, first.optimizer) == (200, 0.03, [120, 160], "sgd")
-    assert (later.epochs, later.lr, later.milestones, later.momentum) == (60, 0.003, [], 0.9)
+    assert (later.epochs, later.lr, later.milestones, later.momentum) == (200, 0.03, [120, 160], 0.9)

@@ -55,7 +55,7 @@ def test_every_method_runs_two_stages(protocol, tmp_path, method):
     extra = ["method.prompt_epochs=1", "method.backbone_epochs=1"] if method == "lifelongpr" else []
     if method == "ccl":  # CCL's own schedule (200 epochs, then 60) shrunk like the others
         extra = ["method.negatives_first=16", "method.negatives_later=8", "method.first_epochs=2",
-                 "method.first_milestones=[1]", "method.epochs=2"]
+                 "method.first_milestones=[1]", "method.epochs=2", "method.milestones=[1]"]
     out = tmp_path / method
     assert main(_run_args(two, method, out, extra)) == 0
     results = json.loads((out / "results.json").read_text())

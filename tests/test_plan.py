@@ -46,7 +46,7 @@ def test_plan_variants(capsys):
     assert ft["memory"] == {"used": False}
     ccl = _plan(capsys, "--protocol", "seq1", "--method", "ccl")
     assert [(p["epochs"], p["lr"], p["optimizer"]) for p in ccl["stages"][0]["phases"]] == [(200, 0.03, "sgd")]
-    assert [(p["epochs"], p["lr"], p["milestones"]) for p in ccl["stages"][1]["phases"]] == [(60, 0.003, [])]
+    assert [(p["epochs"], p["lr"], p["milestones"]) for p in ccl["stages"][1]["phases"]] == [(200, 0.03, [120, 160])]
     small = _plan(capsys, "--protocol", "synth-seq1", "--method", "lifelongpr", "--config", "small")
     assert [p["epochs"] for p in small["stages"][1]["phases"]] == [4, 4]
     assert small["memory"]["k_total"] == 32

@@ -17,10 +17,13 @@ Checked against the release (cloudcjf/CCL, ``training/trainer_continual.py``, ``
   replayed samples' normalised 128-d projections, the teacher being the frozen previous model *with
   its head*, weighted by lambda * w(epoch) (lambda 1, w over the stage's epochs). Self-similarity
   is excluded from each softmax (the release multiplies it by 0, which leaves a logit of 0 in).
-- Its own optimiser, SGD momentum 0.9, weight decay 1e-3: the first stage lr 0.03 for 200 epochs,
-  x0.1 at 120 and 160 (``train.moco``); later stages lr 0.003 for 60 epochs, no drop
-  (``train.continual``). The release's file also holds the batch size 32 (ours: ``train.batch_size``,
-  without expansion). Evaluation uses the 256-d descriptor (the heads are training-only).
+- Its own optimiser, SGD lr 0.03, momentum 0.9, weight decay 1e-3, 200 epochs, x0.1 at 120 and 160,
+  for every stage: the release's ``config/default.yaml`` ``train.optimizer``, which both its first
+  step and ``trainer_continual.py`` read (an earlier version of that file, "ral_version", listed
+  lr 0.003 and 60 epochs for the continual steps under keys its trainer never read; ``method.lr`` /
+  ``method.epochs`` / ``method.milestones`` set that variant). The release's file also holds the
+  batch size 32 (ours: ``train.batch_size``, without expansion). Evaluation uses the 256-d
+  descriptor (the heads are training-only).
 - The teacher is kept in eval mode (the release leaves it in train mode: REFERENCE.md section 4).
 """
 
@@ -68,9 +71,9 @@ class CCL(Strategy):
         first_epochs: int = 200
         first_milestones: list[int] = field(default_factory=lambda: [120, 160])
         first_lr: float = 0.03
-        epochs: int = 60
-        milestones: list[int] = field(default_factory=list)
-        lr: float = 0.003
+        epochs: int = 200
+        milestones: list[int] = field(default_factory=lambda: [120, 160])
+        lr: float = 0.03
         sgd_momentum: float = 0.9
         weight_decay: float = 1e-3
         projection_dim: int = 128

@@ -2,8 +2,8 @@
 # one key per sample of the current environment, InfoNCE (T 0.07, K negatives outside the
 # non-negatives) on the new samples, no triplet loss; replay (as many replayed samples as new ones)
 # with similarity-distribution distillation of the normalised projections on the replayed part.
-# SGD momentum 0.9, weight decay 1e-3: first stage lr 0.03, 200 epochs, x0.1 at 120 and 160; later
-# stages lr 0.003, 60 epochs, no drop (the release's config/default.yaml, train.moco / train.continual).
+# SGD lr 0.03, momentum 0.9, weight decay 1e-3, 200 epochs, x0.1 at 120 and 160, in every stage (the
+# release's config/default.yaml train.optimizer, read by its first step and by trainer_continual.py).
 method:
   name: ccl
   temperature: 0.07
@@ -16,9 +16,9 @@ method:
   first_epochs: 200
   first_milestones: [120, 160]
   first_lr: 0.03
-  epochs: 60
-  milestones: []
-  lr: 0.003
+  epochs: 200
+  milestones: [120, 160]
+  lr: 0.03
   sgd_momentum: 0.9
   weight_decay: 0.001
 memory:
