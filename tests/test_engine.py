@@ -269,6 +269,20 @@ def test_demo_end_to_end_on_tiny_settings(tmp_path, capsys):
     ft = json.loads((runs / "ft" / "results.json").read_text())
     assert ours["stages"][0]["base_model"] == str(runs / "ft" / "stage_0.pt")
     assert ours["recall_matrix"][0] == ft["recall_matrix"][0]
+    assert "one seed (0)" in out and "no paired tests" in out
+    # a second seed: seed 0's runs are reused, seed 1 trains its own base model, and the table
+    # gives intervals and the paired differences
+    assert main(["demo", "--out", str(tmp_path / "demo"), "--config", str(settings), "--quiet",
+                 "--seeds", "0", "1"]) == 0
+    out = capsys.readouterr().out
+    assert "ft (seed 1)" in out and "one seed (" not in out
+    assert "lifelongpr − ft" in out and "Paired differences" in out
+    second = json.loads((runs / "lifelongpr-seed1" / "results.json").read_text())
+    assert second["seed"] == 1 and second["stages"][0]["base_model"] == str(runs / "ft-seed1" / "stage_0.pt")
+    assert json.loads((runs / "ft" / "results.json").read_text()) == ft  # not trained again
+    summary = json.loads((report / "summary.json").read_text())
+    assert [g["seeds"] for g in summary["groups"]] == [[0, 1], [0, 1]]
+    assert all(p["n"] == 2 and p["ci95"] is not None for p in summary["paired"])
 
 
 def test_transfer_matrix_of_models_trained_on_one_environment_each(protocol, trained, tmp_path, capsys):

@@ -5,11 +5,17 @@ the comparison table and writes the recall-matrix heatmaps. Settings: configs/ex
 The methods whose first stage is plain training share one base model (the first one's
 ``stage_0.pt``), as the paper starts every method from one backbone trained on Oxford.
 Every step is resumable: run it again to continue an interrupted demo.
+
+``--seeds 0 1 2`` repeats the runs with more training seeds (each seed with its own base model;
+the data stay those of the config's seed), and the table then gives 95% intervals and the paired
+differences between the methods. The config seed's runs stay in ``runs/<method>``, so they are
+reused; other seeds go to ``runs/<method>-seed<N>``, as in experiments/head_to_head.sh.
 """
 
 from __future__ import annotations
 
 import argparse
+import itertools
 import time
 from pathlib import Path
 
@@ -20,6 +26,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--out", default="lifelongpr-demo", help="output folder (default ./lifelongpr-demo)")
     parser.add_argument("--config", default=None, help="demo settings YAML (default: the shipped demo.yaml)")
     parser.add_argument("--methods", default=None, help="comma-separated methods (default from the config)")
+    parser.add_argument("--seeds", type=int, nargs="+", default=None, metavar="SEED",
+                        help="training seeds (default: the config's seed); two or more give intervals "
+                             "and paired tests, each seed costing one more demo's training time")
     add_device_argument(parser)
     parser.add_argument("--quiet", action="store_true")
 
@@ -27,6 +36,7 @@ def add_arguments(parser) -> None:
 def run(args) -> int:
     from ..config import read_yaml, resolve_config_file
     from ..data.synth import generate_protocol
+    from ..errors import ConfigError
     from ..evaluation.report import write_report
     from ._common import assemble_config
 
@@ -34,38 +44,52 @@ def run(args) -> int:
     out = Path(args.out)
     started = time.perf_counter()
     data_dir = out / "data"
+    # every training seed sees the data of the config's seed, so seed-to-seed differences are the
+    # training's own noise, as the paper's seeds share one benchmark
+    data_seed = int(settings.get("seed", 0))
+    seeds = list(dict.fromkeys(args.seeds)) if args.seeds else [data_seed]
+    if len(seeds) != len(args.seeds or seeds):
+        raise ConfigError(f"--seeds: a seed is given twice ({' '.join(map(str, args.seeds))})")
     print(f"[demo] generating {settings['protocol']} ({settings['scale']} scale) in {data_dir}")
     summary = generate_protocol(settings["protocol"], data_dir, scale=settings["scale"],
-                                seed=int(settings.get("seed", 0)), progress=not args.quiet)
+                                seed=data_seed, progress=not args.quiet)
     protocol_path = summary["path"]
     methods = args.methods.split(",") if args.methods else list(settings["methods"])
     run_dirs = []
     from ..engine.runner import LifelongRun
     from ..strategies import STRATEGIES
 
-    # the methods whose first stage is plain training start from one base model, trained by the
-    # first of them (as the paper starts every method from one Oxford-trained backbone)
-    base_model = None
-    for method in methods:
+    # the methods whose first stage is plain training start from one base model per seed, trained
+    # by the first of them (as the paper starts every method from one Oxford-trained backbone; a
+    # base model of another seed is refused)
+    base_models: dict[int, str] = {}
+    for seed, method in itertools.product(seeds, methods):
+        base_model = base_models.get(seed)
+        folder = method if seed == data_seed else f"{method}-seed{seed}"
         ns = argparse.Namespace(protocol=str(protocol_path), data_root=None, backbone=settings["backbone"],
-                                out=str(out / "runs" / method), config=None,
+                                out=str(out / "runs" / folder), config=None,
                                 overrides=list(settings.get("overrides", []))
                                 + list((settings.get("method_overrides") or {}).get(method, [])),
-                                seed=int(settings.get("seed", 0)), device=args.device, precision=None)
+                                seed=seed, device=args.device, precision=None)
         strategy = STRATEGIES.get(method)  # an unknown method is reported by assemble_config
         shares_base = strategy is not None and strategy.plain_first_stage
         if shares_base and base_model is not None:
             ns.overrides.append(f"base_model={base_model}")
         run = LifelongRun(assemble_config(ns, method), ns.out, progress=not args.quiet)
-        print(f"[demo] {method}: training on {' -> '.join(run.protocol.names)}"
+        seed_text = f" (seed {seed})" if len(seeds) > 1 else ""
+        print(f"[demo] {method}{seed_text}: training on {' -> '.join(run.protocol.names)}"
               + (f" (first stage: {method if base_model is None else 'the shared base model'})"
                  if shares_base else ""))
         run.run()
         if shares_base and base_model is None:
-            base_model = str(Path(ns.out) / "stage_0.pt")
+            base_models[seed] = str(Path(ns.out) / "stage_0.pt")
         run_dirs.append(ns.out)
     table = write_report(run_dirs, out / "report")
     print(table)
+    if len(seeds) == 1:
+        print(f"[demo] one seed ({seeds[0]}): the table shows single runs, with no intervals and no "
+              f"paired tests; `lifelongpr demo --seeds {seeds[0]} {seeds[0] + 1} {seeds[0] + 2}` adds two "
+              "more seeds (this seed's runs are reused)")
     print(f"[demo] report, heatmaps and plots in {out / 'report'}; runs in {out / 'runs'} "
           f"({time.perf_counter() - started:.0f} s)")
     return 0
