@@ -1,12 +1,15 @@
 #!/usr/bin/env bash
 # Head-to-head: ft / incloud / ccl / lifelongpr / joint on MinkLoc3D, synth-seq1 and synth-seq2,
-# 3 seeds (30 runs), then one report per protocol. Resumable run by run: rerun the script to
+# 5 seeds (50 runs), then one report per protocol. Resumable run by run: rerun the script to
 # continue (finished run directories are skipped, unfinished ones resumed).
-#   bash experiments/head_to_head.sh [OUT] [SEEDS] [PROTOCOLS]
+#   bash experiments/head_to_head.sh [OUT] [SEEDS] [PROTOCOLS] [METHODS]
+# METHODS "ft joint" judges a benchmark setting by FT's forgetting and Joint's bound alone, as a
+# setting must be chosen without looking at the methods it is meant to compare.
 set -euo pipefail
 out=${1:-results/head_to_head}
-seeds=${2:-"0 1 2"}
+seeds=${2:-"0 1 2 3 4"}
 protocols=${3:-"synth-seq1 synth-seq2"}
+methods=${4:-"ft incloud joint ccl lifelongpr"}
 for protocol in $protocols; do
   lifelongpr generate --protocol "$protocol" --scale small --seed 0 --out "data/$protocol"
   for seed in $seeds; do
@@ -14,7 +17,7 @@ for protocol in $protocols; do
     # paper starts every method from one backbone trained on the first environment; ccl trains
     # its first stage with its own contrastive objective
     base="$out/$protocol/ft-seed$seed/stage_0.pt"
-    for method in ft incloud joint ccl lifelongpr; do
+    for method in $methods; do
       shared=()
       case $method in incloud|joint|lifelongpr) shared=(--set "base_model=$base") ;; esac
       lifelongpr run --protocol "data/$protocol/protocol.yaml" --method "$method" --backbone minkloc3d \
