@@ -48,8 +48,30 @@ from torch import nn
 from ..errors import LifelongPRError
 
 
-def _ffn(dim: int, hidden: int) -> nn.Sequential:
-    return nn.Sequential(nn.Linear(dim, hidden), nn.ReLU(), nn.Linear(hidden, dim))
+class ResidualCrossAttention(nn.Module):
+    """``x <- x + CrossAttn(query=LN(x), key=value=LN(context))`` (pre-LayerNorm, residual)."""
+
+    def __init__(self, dim: int, num_heads: int) -> None:
+        super().__init__()
+        self.norm_query = nn.LayerNorm(dim)
+        self.norm_context = nn.LayerNorm(dim)
+        self.attn = nn.MultiheadAttention(dim, num_heads, batch_first=True)
+
+    def forward(self, x: torch.Tensor, context: torch.Tensor) -> torch.Tensor:
+        kv = self.norm_context(context)
+        return x + self.attn(self.norm_query(x), kv, kv, need_weights=False)[0]
+
+
+class ResidualFFN(nn.Module):
+    """``x <- x + FFN(LN(x))``, FFN = Linear dim -> hidden, ReLU, Linear hidden -> dim."""
+
+    def __init__(self, dim: int, hidden: int) -> None:
+        super().__init__()
+        self.norm = nn.LayerNorm(dim)
+        self.net = nn.Sequential(nn.Linear(dim, hidden), nn.ReLU(), nn.Linear(hidden, dim))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return x + self.net(self.norm(x))
 
 
 class PromptBlock(nn.Module):
@@ -59,19 +81,14 @@ class PromptBlock(nn.Module):
         super().__init__()
         self.norm_self = nn.LayerNorm(dim)
         self.self_attn = nn.MultiheadAttention(dim, num_heads, batch_first=True)
-        self.norm_query = nn.LayerNorm(dim)
-        self.norm_cloud = nn.LayerNorm(dim)
-        self.cross_attn = nn.MultiheadAttention(dim, num_heads, batch_first=True)
-        self.norm_ffn = nn.LayerNorm(dim)
-        self.ffn = _ffn(dim, ffn_dim)
+        self.read_cloud = ResidualCrossAttention(dim, num_heads)
+        self.ffn = ResidualFFN(dim, ffn_dim)
 
     def forward(self, prompts: torch.Tensor, features: torch.Tensor) -> torch.Tensor:
         """``prompts`` (B, k, d) of each cloud, ``features`` (B, N, d) -> the updated prompts."""
         p = self.norm_self(prompts)
         prompts = prompts + self.self_attn(p, p, p, need_weights=False)[0]
-        cloud = self.norm_cloud(features)
-        prompts = prompts + self.cross_attn(self.norm_query(prompts), cloud, cloud, need_weights=False)[0]
-        return prompts + self.ffn(self.norm_ffn(prompts))
+        return self.ffn(self.read_cloud(prompts, features))
 
 
 class PromptReadout(nn.Module):
@@ -79,16 +96,11 @@ class PromptReadout(nn.Module):
 
     def __init__(self, dim: int, num_heads: int, ffn_dim: int) -> None:
         super().__init__()
-        self.norm_points = nn.LayerNorm(dim)
-        self.norm_prompts = nn.LayerNorm(dim)
-        self.cross_attn = nn.MultiheadAttention(dim, num_heads, batch_first=True)
-        self.norm_ffn = nn.LayerNorm(dim)
-        self.ffn = _ffn(dim, ffn_dim)
+        self.read_prompts = ResidualCrossAttention(dim, num_heads)
+        self.ffn = ResidualFFN(dim, ffn_dim)
 
     def forward(self, features: torch.Tensor, prompts: torch.Tensor) -> torch.Tensor:
-        kv = self.norm_prompts(prompts)
-        features = features + self.cross_attn(self.norm_points(features), kv, kv, need_weights=False)[0]
-        return features + self.ffn(self.norm_ffn(features))
+        return self.ffn(self.read_prompts(features, prompts))
 
 
 class PromptModule(nn.Module):
