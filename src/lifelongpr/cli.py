@@ -36,14 +36,42 @@ def build_parser() -> argparse.ArgumentParser:
 
     parser = argparse.ArgumentParser(prog="lifelongpr", description=__doc__.splitlines()[0])
     parser.add_argument("--version", action="version", version=f"lifelongpr {__version__}")
+    # parsed by main() before the command name (and accepted after it by every command)
+    parser.add_argument("-v", "--verbose", action="count", default=0,
+                        help="more output: every epoch's line and debug messages")
+    parser.add_argument("--quiet", action="store_true", help="warnings and errors only, no progress bars")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, help_text in COMMANDS.items():
         sub.add_parser(name, help=help_text, add_help=False)
     return parser
 
 
+def _leading_verbosity(argv: list[str]) -> tuple[int, list[str]]:
+    """Strip ``-v`` / ``-vv`` / ``--verbose`` / ``--quiet`` given before the command name."""
+    verbosity = 0
+    while argv and argv[0] in ("-v", "-vv", "-vvv", "--verbose", "--quiet", "-q"):
+        flag = argv.pop(0)
+        verbosity += -1 if flag in ("--quiet", "-q") else max(1, flag.count("v"))
+    return verbosity, argv
+
+
+def _add_verbosity_arguments(sub: argparse.ArgumentParser) -> None:
+    """``-v`` and ``--quiet`` on every command (a command that defines its own --quiet keeps it)."""
+    known = sub._option_string_actions
+    if "-v" not in known and "--verbose" not in known:
+        sub.add_argument("-v", "--verbose", action="count", default=0,
+                         help="more output: every epoch's line and debug messages")
+    if "--quiet" not in known:
+        sub.add_argument("--quiet", action="store_true",
+                         help="warnings and errors only, no progress bars")
+
+
 def main(argv: list[str] | None = None) -> int:
+    from .logs import configure_logging
+    from .progress import allow_bars
+
     argv = list(sys.argv[1:] if argv is None else argv)
+    verbosity, argv = _leading_verbosity(argv)
     parser = build_parser()
     if not argv or argv[0] not in COMMANDS:
         args = parser.parse_args(argv)  # prints help / version / an error naming the valid commands
@@ -53,7 +81,12 @@ def main(argv: list[str] | None = None) -> int:
     module = importlib.import_module(f"lifelongpr.commands.{name.replace('-', '_')}")
     sub = argparse.ArgumentParser(prog=f"lifelongpr {name}", description=COMMANDS[name])
     module.add_arguments(sub)
+    _add_verbosity_arguments(sub)
     args = sub.parse_args(argv[1:])
+    quiet = verbosity < 0 or bool(getattr(args, "quiet", False))
+    verbosity = -1 if quiet else verbosity + int(getattr(args, "verbose", 0) or 0)
+    configure_logging(verbosity)
+    allow_bars(not quiet)
     try:
         return int(module.run(args) or 0)
     except LifelongPRError as exc:

@@ -6,8 +6,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 import torch
-from tqdm import tqdm
-
+from ..progress import progress_bar
 from .devices import autocast
 
 
@@ -28,7 +27,7 @@ def compute_descriptors(model: torch.nn.Module, paths: Sequence[str], device: to
     out = []
     try:
         batches = range(0, len(paths), batch_size)
-        for start in tqdm(batches, desc=progress, leave=False, disable=progress is None):
+        for start in progress_bar(batches, enabled=progress is not None, desc=progress, leave=False):
             clouds = []
             for path in paths[start:start + batch_size]:
                 cloud = cache.get(path) if cache is not None else None

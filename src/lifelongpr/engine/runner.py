@@ -10,21 +10,23 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import logging
 import os
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
-from tqdm import tqdm
-
 from ..config import RunConfig, merge_dicts, to_dict
 from ..data.protocol import Protocol, check_protocol_data, load_protocol
 from ..errors import CheckpointError, ConfigError
+from ..progress import progress_bar
 from .checkpoint import load_checkpoint, save_checkpoint
 from .devices import resolve_device, resolve_precision, set_deterministic
 from .plan import plan_summary, training_plan
 from .trainer import Trainer, derive_seed
+
+log = logging.getLogger(__name__)
 
 RESULTS_FILE = "results.json"
 CHECKPOINT_FILE = "checkpoint.pt"
@@ -221,8 +223,8 @@ class LifelongRun:
                                        self.precision, progress=label if self.progress else None,
                                        cache=eval_cache)
 
-        stage_bar = tqdm(range(T), desc=f"{cfg.method.get('name')} {self.protocol.name}",
-                         disable=not self.progress, initial=stage)
+        stage_bar = progress_bar(range(T), enabled=self.progress, initial=stage,
+                                 desc=f"{cfg.method.get('name')} {self.protocol.name}")
         while stage < T:
             env = envs[stage]
             started = time.perf_counter()
@@ -306,8 +308,8 @@ class LifelongRun:
             })
             summary = ", ".join(f"{k} {v:.1f}" for k, v in row.items())
             trained = f"base model {cfg.base_model}" if from_base else f"{train_seconds:.0f}s train"
-            tqdm.write(f"[{cfg.method.get('name')}] stage {stage + 1}/{T} {env.name}: R@1 {summary} "
-                       f"({trained}, {eval_seconds:.0f}s eval)")
+            log.info("[%s] stage %d/%d %s: R@1 %s (%s, %.0fs eval)", cfg.method.get("name"),
+                     stage + 1, T, env.name, summary, trained, eval_seconds)
             stage += 1
             phase_index = 0
             stage_start_state = None

@@ -8,6 +8,7 @@ checkpoint draws exactly the batches and augmentations the uninterrupted run dre
 from __future__ import annotations
 
 import json
+import logging
 import math
 import time
 from pathlib import Path
@@ -15,11 +16,13 @@ from typing import Callable
 
 import numpy as np
 import torch
-from tqdm import tqdm
 
 from ..config import TrainConfig
+from ..progress import bars_drawn, progress_bar
 from ..strategies.base import Phase, StageContext, Strategy
 from .devices import autocast, loader_settings
+
+log = logging.getLogger(__name__)
 
 
 def derive_seed(*parts: int) -> int:
@@ -158,8 +161,9 @@ class Trainer:
             epoch_batches.batches = list(sampler)
             items = loader if loader is not None else ([training_set[k] for k in pairs]
                                                        for pairs in epoch_batches.batches)
-            batches = tqdm(items, total=len(epoch_batches), desc=f"stage {ctx.stage} {ctx.env} {phase.name} "
-                           f"epoch {epoch + 1}/{phase.epochs}", leave=False, disable=not self.progress)
+            batches = progress_bar(items, enabled=self.progress, total=len(epoch_batches), leave=False,
+                                   desc=f"stage {ctx.stage + 1} {ctx.env} {phase.name} "
+                                        f"epoch {epoch + 1}/{phase.epochs}")
             for pair_items in batches:
                 batch = training_set.collate(pair_items)
                 if pin:
@@ -192,5 +196,10 @@ class Trainer:
             if strategy.uses_batch_expansion() and "active_fraction" in means:
                 expansion.update(means["active_fraction"])
             self._log(record)
+            # one line per epoch where no bar shows the progress (redirected output, --quiet)
+            log.log(logging.DEBUG if bars_drawn(self.progress) else logging.INFO,
+                    "stage %d %s %s epoch %d/%d: loss %.4f, %d batches of %d, %.1f s",
+                    ctx.stage + 1, ctx.env, phase.name, epoch + 1, phase.epochs,
+                    means.get("loss", float("nan")), count, record["batch_size"], record["seconds"])
             on_epoch_end({"epoch": epoch + 1, "optimizer": optimizer.state_dict(),
                           "scheduler": scheduler.state_dict(), "expansion": expansion.state_dict()})

@@ -366,10 +366,10 @@ def write_protocol(path: Path, name: str, domains, scale) -> Path:
 
 
 def _progress(total: int, desc: str, enabled: bool):
-    from tqdm.auto import tqdm
+    from ...progress import progress_bar
 
-    return tqdm(total=total, desc=desc, unit="submap", disable=not enabled, dynamic_ncols=True,
-                leave=False)
+    return progress_bar(total=total, desc=desc, unit="submap", enabled=enabled, dynamic_ncols=True,
+                        leave=False)
 
 
 def generate_domain(name: str, out, scale="tiny", seed: int = 0, *, caster: str = "auto",

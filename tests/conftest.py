@@ -1,0 +1,41 @@
+"""Fixtures shared by several test modules."""
+
+from pathlib import Path
+
+import pytest
+
+
+@pytest.fixture(scope="session")
+def tiny_synth(tmp_path_factory) -> Path:
+    """The tiny synth-seq1 benchmark, generated once per test session; returns its protocol file."""
+    from lifelongpr.data.synth import generate_protocol
+
+    out = tmp_path_factory.mktemp("tiny-synth")
+    return Path(generate_protocol("synth-seq1", out, scale="tiny", seed=0, progress=False)["path"])
+
+
+@pytest.fixture(scope="session")
+def tiny_two_env(tiny_synth, tmp_path_factory) -> Path:
+    """The first two environments of :func:`tiny_synth` as a protocol of their own."""
+    import yaml
+
+    data = yaml.safe_load(tiny_synth.read_text())
+    data["environments"] = data["environments"][:2]
+    data["data_root"] = str(tiny_synth.parent.resolve())
+    path = tmp_path_factory.mktemp("two-env") / "two.yaml"
+    path.write_text(yaml.safe_dump(data))
+    return path
+
+
+# A couple of batches of 8 clouds per stage: enough to exercise a run end to end.
+FAST_SETTINGS = ["train.epochs=2", "train.milestones=[1]", "train.batch_size=8",
+                 "train.batch_size_limit=8", "train.batches_per_epoch=2", "train.eval_batch_size=16",
+                 "memory.k_total=8"]
+
+
+def run_arguments(protocol, method, out, backbone="pointnetvlad", extra=()) -> list[str]:
+    args = ["run", "--protocol", str(protocol), "--method", method, "--backbone", backbone,
+            "--out", str(out)]
+    for item in FAST_SETTINGS + list(extra):
+        args += ["--set", item]
+    return args
