@@ -40,6 +40,8 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import DataError
+from ..figures import new_figure as _new_figure
+from ..figures import save_figure as _save_figure
 from .metrics import FORGETTING_MODES, RecallMatrix
 from .statistics import CONFIDENCE, describe, excludes_zero, paired_difference
 
@@ -412,30 +414,6 @@ def _panels(runs: list[Run]) -> list[tuple[str, list[Run]]]:
 
 def _mean_matrix(members: list[Run]) -> np.ndarray:
     return np.mean(np.stack([m.matrix.seen() for m in members]), axis=0)
-
-
-def _new_figure(width: float, height: float, layout: str | None = None):
-    from matplotlib.backends.backend_agg import FigureCanvasAgg  # noqa: PLC0415 - lazy
-    from matplotlib.figure import Figure  # noqa: PLC0415
-
-    fig = Figure(figsize=(width, height), dpi=100, layout=layout)
-    FigureCanvasAgg(fig)
-    return fig
-
-
-def _save_figure(fig, path: Path) -> Path:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
-        fig.savefig(tmp, format="png")
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return path
 
 
 def plot_heatmaps(runs: Iterable[Run], path) -> Path:

@@ -1,4 +1,5 @@
-"""Preview pictures: a bird's-eye and a side view of a few submaps per domain (matplotlib Agg)."""
+"""Preview pictures: a bird's-eye and a side view of a few submaps per domain (a matplotlib Figure on
+its own Agg canvas, so the caller's pyplot backend is left alone)."""
 
 from __future__ import annotations
 
@@ -10,11 +11,7 @@ import numpy as np
 def write_preview(root, plan, out, per_domain: int = 3) -> list[Path]:
     """Write ``<out>/<domain>.png`` (bird's-eye and side view of ``per_domain`` submaps) and
     ``<out>/<domain>-route.png`` (the world's primitives and the runs' positions)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    from ...figures import new_figure, save_figure
     from ..clouds import read_cloud
 
     out = Path(out)
@@ -24,7 +21,8 @@ def write_preview(root, plan, out, per_domain: int = 3) -> list[Path]:
     run = test[0]
     paths = run.submap_paths(Path(root), spec.extension)
     picks = np.linspace(0, len(paths) - 1, per_domain).round().astype(int)
-    fig, axes = plt.subplots(2, per_domain, figsize=(4 * per_domain, 7), squeeze=False)
+    fig = new_figure(4 * per_domain, 7)
+    axes = fig.subplots(2, per_domain, squeeze=False)
     for col, k in enumerate(picks):
         cloud = read_cloud(paths[k])
         c = cloud[:, 2]
@@ -37,11 +35,11 @@ def write_preview(root, plan, out, per_domain: int = 3) -> list[Path]:
     fig.suptitle(f"{spec.name}: {spec.mirrors}", fontsize=10)
     fig.tight_layout()
     first = out / f"{spec.name}.png"
-    fig.savefig(first, dpi=90)
-    plt.close(fig)
+    save_figure(fig, first, dpi=90)
 
     world = run.world
-    fig, ax = plt.subplots(figsize=(7, 7))
+    fig = new_figure(7, 7)
+    ax = fig.subplots()
     b = world.static.boxes
     ax.scatter(b[:, 0], b[:, 1], s=np.clip(b[:, 4] * b[:, 5] / 4, 1, 60), marker="s", c="0.5",
                label="boxes")
@@ -55,6 +53,5 @@ def write_preview(root, plan, out, per_domain: int = 3) -> list[Path]:
     ax.legend(fontsize=7, loc="upper right")
     ax.set_title(f"{spec.name}: test world ({world.style}) and runs")
     second = out / f"{spec.name}-route.png"
-    fig.savefig(second, dpi=90)
-    plt.close(fig)
+    save_figure(fig, second, dpi=90)
     return [first, second]
