@@ -352,13 +352,15 @@ def build_run_config(protocol: str, method: str = "ft", backbone: str = "minkloc
     ``precision`` / ``data_root``, then the dotted ``overrides`` (``["train.epochs=5"]``).
     Unknown methods and backbones list the valid names; unknown keys name themselves.
     """
-    from .models.registry import MODEL_NAMES
-    from .strategies import STRATEGIES
+    from .models.registry import model_names
+    from .strategies import strategy_names
 
-    if method not in STRATEGIES:
-        raise ConfigError(f"method {method!r}: unknown method (valid: {', '.join(sorted(STRATEGIES))})")
-    if backbone not in MODEL_NAMES:
-        raise ConfigError(f"backbone {backbone!r}: unknown backbone (valid: {', '.join(MODEL_NAMES)})")
+    # plugins' methods and backbones count (lifelongpr.plugins); they have no shipped YAML
+    methods = strategy_names()
+    if method not in methods:
+        raise ConfigError(f"method {method!r}: unknown method (valid: {', '.join(methods)})")
+    if backbone not in model_names():
+        raise ConfigError(f"backbone {backbone!r}: unknown backbone (valid: {', '.join(model_names())})")
     data: dict = {"model": {"backbone": backbone}, "method": {"name": method}}
     data = merge_dicts(shipped_defaults(data), data)
     if config:
@@ -368,10 +370,10 @@ def build_run_config(protocol: str, method: str = "ft", backbone: str = "minkloc
         per_method = extra.pop("per_method", None) or {}
         if not isinstance(per_method, dict):
             raise ConfigError(f"{config_path}: per_method: expected a mapping of method name to settings")
-        unknown = sorted(set(per_method) - set(STRATEGIES))
+        unknown = sorted(set(per_method) - set(methods))
         if unknown:
             raise ConfigError(f"{config_path}: per_method.{unknown[0]}: unknown method "
-                              f"(valid: {', '.join(sorted(STRATEGIES))})")
+                              f"(valid: {', '.join(methods)})")
         data = merge_dicts(data, extra)
         data = merge_dicts(data, per_method.get(method) or {})
     data["protocol"] = str(protocol)

@@ -19,3 +19,7 @@ class DataError(LifelongPRError):
 
 class CheckpointError(LifelongPRError):
     """A checkpoint is missing, corrupt, or belongs to another model or version."""
+
+
+class PluginError(LifelongPRError):
+    """A plugin (an entry point of ``lifelongpr.models`` / ``lifelongpr.strategies``) is broken."""

@@ -36,18 +36,19 @@ RESUME_FREE_KEYS = {"device", "threads", "train.num_workers"}
 
 
 def method_names() -> list[str]:
-    from ..strategies import STRATEGIES
+    from ..strategies import strategy_names
 
-    return sorted(STRATEGIES)
+    return strategy_names()
 
 
 def create_strategy(cfg: RunConfig):
-    from ..strategies import STRATEGIES
+    from ..strategies import strategy_class
 
     name = cfg.method.get("name")
-    if name not in STRATEGIES:
-        raise ConfigError(f"method.name: unknown method {name!r} (valid: {', '.join(sorted(STRATEGIES))})")
-    return STRATEGIES[name](cfg.method, cfg.train)
+    cls = strategy_class(name) if isinstance(name, str) else None
+    if cls is None:
+        raise ConfigError(f"method.name: unknown method {name!r} (valid: {', '.join(method_names())})")
+    return cls(cfg.method, cfg.train)
 
 
 def create_run_model(cfg: RunConfig, device: torch.device):
@@ -350,7 +351,7 @@ class LifelongRun:
         train: a plain first stage, the same first environment, backbone, seed and ``train``
         settings. Anything else is refused, naming what differs."""
         from ..models.registry import model_spec
-        from ..strategies import STRATEGIES
+        from ..strategies import strategy_class
 
         path = Path(self.cfg.base_model)
         method = self.cfg.method.get("name")
@@ -373,7 +374,8 @@ class LifelongRun:
                                   f"{model_spec(model.backbone)}")
         stored = state.get("config") or {}
         base_method = (stored.get("method") or {}).get("name")
-        if base_method not in STRATEGIES or not STRATEGIES[base_method].plain_first_stage:
+        base_class = strategy_class(base_method) if isinstance(base_method, str) else None
+        if base_class is None or not base_class.plain_first_stage:
             raise CheckpointError(f"{path}: written by a {base_method!r} run, whose first stage is "
                                   f"not plain training")
         differ = []

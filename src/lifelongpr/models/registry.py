@@ -3,6 +3,8 @@
 Every backbone subclasses :class:`lifelongpr.models.base.Backbone`; its constructor keywords are its
 configuration, kept in ``model.config`` so :func:`model_from_spec` can rebuild it. The backbone
 classes are imported lazily (``minkloc3d`` and its sparse-convolution backends are optional weight).
+Backbones of other packages come in through :func:`lifelongpr.plugins.register_model` and the
+``lifelongpr.models`` entry points, read only when a name is not one of ours.
 
 ``seed`` is a registry keyword, not a backbone one: when given, the parameters are initialised from
 ``torch.manual_seed(seed)`` inside a forked RNG (the global RNG state is left untouched), so the
@@ -28,12 +30,24 @@ _MODELS = {
 MODEL_NAMES: tuple[str, ...] = tuple(_MODELS)
 
 
+def model_names() -> list[str]:
+    """The shipped backbones, then those registered by plugins."""
+    from ..plugins import registered_names
+
+    return list(MODEL_NAMES) + registered_names("model")
+
+
 def model_class(name: str) -> type[Backbone]:
     """The backbone class registered as ``name`` (imported on first use)."""
-    if name not in _MODELS:
-        raise LifelongPRError(f"unknown model {name!r}; valid models: {', '.join(MODEL_NAMES)}")
-    module, cls = _MODELS[name]
-    return getattr(importlib.import_module(module), cls)
+    if name in _MODELS:
+        module, cls = _MODELS[name]
+        return getattr(importlib.import_module(module), cls)
+    from ..plugins import registered
+
+    found = registered("model", name)
+    if found is None:
+        raise LifelongPRError(f"unknown model {name!r}; valid models: {', '.join(model_names())}")
+    return found
 
 
 def _check_kwargs(name: str, cls: type, cfg: dict) -> None:
@@ -59,9 +73,16 @@ def create_model(name: str, seed: int | None = None, **cfg) -> Backbone:
         return cls(**cfg)
 
 
+def _registered_class(name: str) -> type | None:
+    try:
+        return model_class(name)
+    except LifelongPRError:
+        return None
+
+
 def model_spec(model: Backbone) -> dict:
     """``{"name", "config", "version"}``: plain values that rebuild ``model`` (without its weights)."""
-    if not isinstance(model, Backbone) or model.name not in _MODELS:
+    if not isinstance(model, Backbone) or _registered_class(model.name) is not type(model):
         raise LifelongPRError(f"model_spec: not a registered backbone: {type(model).__name__}")
     return {"name": model.name, "config": dict(model.config),
             "version": int(getattr(type(model), "spec_version", 1))}
@@ -78,9 +99,12 @@ def model_from_spec(spec: dict, expected_name: str | None = None) -> Backbone:
     name = spec["name"]
     if expected_name is not None and name != expected_name:
         raise CheckpointError(f"model spec: checkpoint holds a {name!r} model, expected {expected_name!r}")
-    if name not in _MODELS:
-        raise CheckpointError(f"model spec: unknown model {name!r}; valid models: {', '.join(MODEL_NAMES)}")
-    cls = model_class(name)
+    try:
+        cls = model_class(name)
+    except CheckpointError:
+        raise
+    except LifelongPRError as exc:
+        raise CheckpointError(f"model spec: {exc}") from None
     version = int(getattr(cls, "spec_version", 1))
     if spec["version"] != version:
         raise CheckpointError(f"model spec: {name!r} checkpoint has version {spec['version']!r}, "

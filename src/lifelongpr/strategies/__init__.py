@@ -7,7 +7,25 @@ from .incloud import InCloud
 from .joint import Joint
 from .lifelongpr import LifelongPR
 
+#: the shipped methods; plugins add theirs through lifelongpr.plugins (see strategy_class)
 STRATEGIES = {cls.name: cls for cls in (FineTune, InCloud, CCL, Joint, LifelongPR)}
 
+
+def strategy_names() -> list[str]:
+    """The shipped methods, then those registered by plugins."""
+    from ..plugins import registered_names
+
+    return sorted(STRATEGIES) + registered_names("strategy")
+
+
+def strategy_class(name: str) -> type[Strategy] | None:
+    """The strategy class of method ``name`` (a plugin's, read on first use), or None."""
+    if name in STRATEGIES:
+        return STRATEGIES[name]
+    from ..plugins import registered
+
+    return registered("strategy", name)
+
+
 __all__ = ["STRATEGIES", "Phase", "StageContext", "Strategy", "FineTune", "InCloud", "CCL", "Joint",
-           "LifelongPR"]
+           "LifelongPR", "strategy_class", "strategy_names"]
