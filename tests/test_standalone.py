@@ -33,6 +33,9 @@ def _third_party_imports() -> set[str]:
                 names = [alias.name for alias in node.names]
             elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
                 names = [node.module]
+            elif (isinstance(node, ast.Call) and getattr(node.func, "attr", None) == "find_spec"
+                  and node.args and isinstance(node.args[0], ast.Constant)):
+                names = [node.args[0].value]  # a package used through another's import (tensorboard)
             else:
                 continue
             for name in names:

@@ -278,6 +278,14 @@ class MemoryConfig:
 
 
 @dataclass
+class LogConfig:
+    """What a run records besides metrics.jsonl and results.json (lifelongpr.engine.tracking)."""
+
+    csv: bool = True  # DIR/metrics.csv, one row per epoch
+    tensorboard: bool = False  # DIR/tensorboard event files; needs the [tensorboard] extra
+
+
+@dataclass
 class RunConfig:
     """Everything a lifelong run (or a one-environment training) depends on."""
 
@@ -293,6 +301,7 @@ class RunConfig:
     train: TrainConfig = field(default_factory=TrainConfig)
     model: ModelConfig = field(default_factory=ModelConfig)
     memory: MemoryConfig = field(default_factory=MemoryConfig)
+    log: LogConfig = field(default_factory=LogConfig)
     # The method's own hyperparameters; the strategy validates them with its own dataclass.
     method: dict = field(default_factory=lambda: {"name": "ft"})
     # A model already trained on the first environment by a run of the same training settings

@@ -32,7 +32,7 @@ RESULTS_FILE = "results.json"
 CHECKPOINT_FILE = "checkpoint.pt"
 MODEL_FILE = "model.pt"
 # Keys (dotted) that may differ between a run and its resumption without changing its results.
-RESUME_FREE_KEYS = {"device", "threads", "train.num_workers"}
+RESUME_FREE_KEYS = {"device", "threads", "train.num_workers", "log"}
 
 
 def method_names() -> list[str]:
@@ -107,6 +107,9 @@ class LifelongRun:
         if not self.protocol.environments:
             raise ConfigError(f"protocol {self.protocol.name}: no environment to train on")
         self.progress = progress
+        from .tracking import check_log_settings
+
+        check_log_settings(cfg.log)
         self.device = resolve_device(cfg.device)
         self.precision = resolve_precision(cfg.train.precision, self.device)
         self.strategy = create_strategy(cfg)
@@ -209,7 +212,10 @@ class LifelongRun:
 
         train_cache: dict = {}
         eval_cache: dict = {}
-        trainer = Trainer(cfg.train, cfg.seed, metrics_path=self.out / "metrics.jsonl",
+        from .tracking import build_hooks
+
+        hooks = build_hooks(cfg.log, self.out)
+        trainer = Trainer(cfg.train, cfg.seed, metrics_path=self.out / "metrics.jsonl", hooks=hooks,
                           progress=self.progress, cloud_cache=train_cache)
         tuples_by_env: dict[str, list] = {}
 
@@ -307,6 +313,8 @@ class LifelongRun:
                 "memory_infoq": dict(memory.infoqs) if self.strategy.uses_memory else {},
                 "base_model": cfg.base_model if from_base else None,
             })
+            for hook in hooks:
+                hook.stage(stage, row, one_percent)
             summary = ", ".join(f"{k} {v:.1f}" for k, v in row.items())
             trained = f"base model {cfg.base_model}" if from_base else f"{train_seconds:.0f}s train"
             log.info("[%s] stage %d/%d %s: R@1 %s (%s, %.0fs eval)", cfg.method.get("name"),
@@ -319,6 +327,8 @@ class LifelongRun:
             self._save_model(model, self.out / f"stage_{stage - 1}.pt", names[:stage])
             stage_bar.update(1)
         stage_bar.close()
+        for hook in hooks:
+            hook.close()
 
         recall = RecallMatrix(names, matrix)
         metrics = recall.metrics(forgetting="paper")

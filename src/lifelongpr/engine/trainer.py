@@ -12,7 +12,7 @@ import logging
 import math
 import time
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Sequence
 
 import numpy as np
 import torch
@@ -92,12 +92,15 @@ class Trainer:
     """Runs the epochs of one phase; the runner owns stages, evaluation and checkpoints."""
 
     def __init__(self, train_cfg: TrainConfig, seed: int, metrics_path: Path | None = None,
-                 progress: bool = True, cloud_cache: dict | None = None) -> None:
+                 progress: bool = True, cloud_cache: dict | None = None,
+                 hooks: Sequence = ()) -> None:
         self.cfg = train_cfg
         self.seed = seed
         self.metrics_path = metrics_path
         self.progress = progress
         self.cloud_cache = cloud_cache if cloud_cache is not None else {}
+        # experiment tracking (lifelongpr.engine.tracking): each gets every epoch's record
+        self.hooks = list(hooks)
 
     def _log(self, record: dict) -> None:
         if self.metrics_path is None:
@@ -196,6 +199,8 @@ class Trainer:
             if strategy.uses_batch_expansion() and "active_fraction" in means:
                 expansion.update(means["active_fraction"])
             self._log(record)
+            for hook in self.hooks:
+                hook.epoch(record)
             # one line per epoch where no bar shows the progress (redirected output, --quiet)
             log.log(logging.DEBUG if bars_drawn(self.progress) else logging.INFO,
                     "stage %d %s %s epoch %d/%d: loss %.4f, %d batches of %d, %.1f s",
