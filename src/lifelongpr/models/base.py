@@ -39,7 +39,9 @@ class Backbone(nn.Module):
             raise LifelongPRError(f"clouds: expected a tensor of shape (B, N, 3), got {shape}")
         if clouds.shape[0] == 0 or clouds.shape[1] == 0:
             raise LifelongPRError(f"clouds: empty batch or cloud, shape {tuple(clouds.shape)}")
-        if not torch.isfinite(clouds).all():
+        # A value check needs the data; an exported graph (torch.export, ONNX) cannot branch on it,
+        # so it is made only when running eagerly. Shape checks above are static and stay.
+        if not torch.compiler.is_compiling() and not torch.isfinite(clouds).all():
             raise LifelongPRError("clouds: contains NaN or infinite coordinates")
         if prompt is not None:
             expected = (clouds.shape[0], clouds.shape[1], prompt_dim)

@@ -70,8 +70,12 @@ def knn(query: torch.Tensor, ref: torch.Tensor, k: int) -> tuple[torch.Tensor, t
             idx_parts.append(d2.topk(k, dim=-1, largest=False, sorted=True).indices)
         idx = torch.cat(idx_parts)
         exact = (gather(r, idx) - q.unsqueeze(2)).square().sum(-1)
-        # Re-sort by the exact distance (the matmul form can swap near-ties).
-        exact, order = exact.sort(dim=-1, stable=True)
+        # Re-sort by the exact distance (the matmul form can swap near-ties). ONNX has no stable
+        # sort; its TopK keeps equal values in index order, which is what a stable sort gives.
+        if torch.compiler.is_compiling():
+            exact, order = exact.topk(k, dim=-1, largest=False, sorted=True)
+        else:
+            exact, order = exact.sort(dim=-1, stable=True)
         idx = idx.gather(-1, order)
     return exact, idx
 
