@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+
 from ..config import RunConfig, merge_dicts, to_dict
 from ..data.protocol import Protocol, check_protocol_data, load_protocol
 from ..errors import CheckpointError, ConfigError
@@ -167,7 +168,7 @@ class LifelongRun:
         set_deterministic(self.device, self.cfg.deterministic)
         state = load_checkpoint(self.out / CHECKPOINT_FILE) if status == "unfinished" else None
         if self.progress:
-            tqdm.write(plan_summary(self.plan))
+            log.info("%s", plan_summary(self.plan))
         return self._run(state)
 
     # ------------------------------------------------------------------------------------------
