@@ -46,6 +46,33 @@ def test_csv_widens_for_statistics_that_appear_later(tmp_path):
     assert [r["loss"] for r in rows] == ["1.0", "0.5", "0.4"]
 
 
+def test_a_programs_own_hook_sees_every_epoch_and_stage(tiny_two_env, tmp_path):
+    from lifelongpr.config import build_run_config
+    from lifelongpr.engine.runner import LifelongRun
+    from conftest import FAST_SETTINGS
+
+    class Recorder:
+        def __init__(self):
+            self.epochs, self.stages, self.closed = [], [], False
+
+        def epoch(self, record):
+            self.epochs.append((record["stage"], record["epoch"]))
+
+        def stage(self, stage, recall, recall_1_percent):
+            self.stages.append((stage, sorted(recall)))
+
+        def close(self):
+            self.closed = True
+
+    recorder = Recorder()
+    cfg = build_run_config(str(tiny_two_env), "ft", "pointnetvlad",
+                           overrides=FAST_SETTINGS + ["log.csv=false"])
+    LifelongRun(cfg, tmp_path / "run", progress=False, hooks=[recorder]).run()
+    assert recorder.epochs == [(0, 1), (0, 2), (1, 1), (1, 2)]
+    assert recorder.stages == [(0, ["oxford"]), (1, ["dcc", "oxford"])]
+    assert recorder.closed and not (tmp_path / "run" / "metrics.csv").exists()
+
+
 def test_unknown_log_key_names_itself(tiny_two_env, tmp_path, capsys):
     out = tmp_path / "run"
     assert main(run_arguments(tiny_two_env, "ft", out, extra=["log.tensorbord=true"])) == 2

@@ -30,6 +30,7 @@ def save_figure(fig, path, dpi: int | None = None) -> Path:
     os.close(fd)
     try:
         fig.savefig(tmp, format="png", dpi=dpi or fig.dpi)
+        os.chmod(tmp, 0o644)  # mkstemp's 0600 would keep the picture from everyone else
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):

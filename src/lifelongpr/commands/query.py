@@ -17,12 +17,26 @@ def add_arguments(parser) -> None:
     parser.add_argument("--save-index", default=None, help="write the map's descriptors to this .npz")
     parser.add_argument("--cloud", action="append", default=[], help="cloud file to recognise (repeatable)")
     parser.add_argument("-k", type=int, default=5, help="number of places to return")
+    parser.add_argument("--plot", default=None, metavar="OUT.png",
+                        help="draw the query and its top-k places in bird's-eye view (one --cloud)")
+    parser.add_argument("--position", type=float, nargs=2, default=None, metavar=("NORTHING", "EASTING"),
+                        help="the query's true position: --plot then marks each place a true "
+                             "neighbour or not")
+    parser.add_argument("--radius", type=float, default=25.0,
+                        help="true-neighbour radius in metres for --plot (default 25)")
     add_device_argument(parser)
 
 
 def run(args) -> int:
+    from ..errors import LifelongPRError
     from ..inference import PlaceIndex, PlaceRecognizer
 
+    if args.plot is not None:  # refused before the model and the map are loaded
+        plot = Path(args.plot)
+        if not plot.parent.is_dir():
+            raise LifelongPRError(f"--plot {plot}: folder {plot.parent} does not exist")
+        if len(args.cloud) != 1:
+            raise LifelongPRError(f"--plot draws one query: give exactly one --cloud (got {len(args.cloud)})")
     recognizer = PlaceRecognizer(args.ckpt, device=args.device)
     if args.map.endswith(".npz"):
         recognizer.index = PlaceIndex.load(args.map)
@@ -31,5 +45,13 @@ def run(args) -> int:
     if args.save_index:
         recognizer.index.save(args.save_index)
     for cloud in args.cloud:
-        print(json.dumps({"cloud": str(Path(cloud)), "places": recognizer.recognise(cloud, args.k)}))
+        places = recognizer.recognise(cloud, args.k)
+        answer = {"cloud": str(Path(cloud)), "places": places}
+        if args.plot is not None:
+            from ..data.clouds import read_cloud
+            from ..inference.plot import plot_retrieval
+
+            answer["plot"] = str(plot_retrieval(read_cloud(cloud), places, args.plot, args.position,
+                                                args.radius, query_name=Path(cloud).name))
+        print(json.dumps(answer))
     return 0

@@ -16,12 +16,36 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="folder for comparison.md/.csv, summary.json and the PNG figures (created if needed)")
     parser.add_argument("--forgetting", choices=("paper", "published"), default="paper",
                         help="F column by the paper's formula (default) or as the public metric code")
+    parser.add_argument("--embeddings", action="store_true",
+                        help="also draw a t-SNE of every environment's descriptors after each stage, per "
+                             "run (OUT/embeddings/<run>/tsne.png; needs scikit-learn, extra [tsne])")
+    parser.add_argument("--embeddings-per-env", type=int, default=150, metavar="N",
+                        help="database submaps described per environment for --embeddings (default 150)")
 
 
 def run(args: argparse.Namespace) -> int:
     from ..evaluation.report import write_report
 
+    if args.embeddings:
+        from ..evaluation.embeddings import require_sklearn
+
+        require_sklearn()  # before any work
     table = write_report(args.run_dirs, args.out, forgetting=args.forgetting)
     sys.stdout.write(table)
+    if args.embeddings:
+        from pathlib import Path
+
+        from ..evaluation.embeddings import write_embeddings
+        from ..evaluation.report import _slug, load_runs
+
+        used: set[str] = set()
+        for run in load_runs(args.run_dirs):
+            name = _slug(run.path.name)
+            while name in used:  # two runs in folders of one name (seeds under different parents)
+                name += "_"
+            used.add(name)
+            picture = write_embeddings(run.path, Path(args.out) / "embeddings" / name,
+                                       per_env=args.embeddings_per_env)
+            print(f"t-SNE of {run.path}: {picture}", file=sys.stderr)
     print(f"report written to {args.out}", file=sys.stderr)
     return 0

@@ -14,6 +14,7 @@ import logging
 import os
 import time
 from pathlib import Path
+from typing import Sequence
 
 import numpy as np
 import torch
@@ -98,7 +99,8 @@ class LifelongRun:
     """One run directory: ``config.json``, ``checkpoint.pt``, ``metrics.jsonl``, ``results.json``."""
 
     def __init__(self, cfg: RunConfig, out_dir: str | Path, protocol: Protocol | None = None,
-                 environments: list[str] | None = None, progress: bool = True) -> None:
+                 environments: list[str] | None = None, progress: bool = True,
+                 hooks: Sequence = ()) -> None:
         self.cfg = cfg
         self.out = Path(out_dir)
         self.protocol = protocol or load_protocol(cfg.protocol, cfg.data_root or None)
@@ -108,6 +110,8 @@ class LifelongRun:
         if not self.protocol.environments:
             raise ConfigError(f"protocol {self.protocol.name}: no environment to train on")
         self.progress = progress
+        # a program's own trackers (lifelongpr.engine.tracking.MetricHook), beside cfg.log's
+        self.extra_hooks = list(hooks)
         from .tracking import check_log_settings
 
         check_log_settings(cfg.log)
@@ -215,7 +219,7 @@ class LifelongRun:
         eval_cache: dict = {}
         from .tracking import build_hooks
 
-        hooks = build_hooks(cfg.log, self.out)
+        hooks = build_hooks(cfg.log, self.out) + self.extra_hooks
         trainer = Trainer(cfg.train, cfg.seed, metrics_path=self.out / "metrics.jsonl", hooks=hooks,
                           progress=self.progress, cloud_cache=train_cache)
         tuples_by_env: dict[str, list] = {}
