@@ -149,14 +149,44 @@ def test_training_round_trip_relative_to_root(tmp_path):
         write_training_tuples(tmp_path / "x.pickle", tuples, root=tmp_path / "elsewhere")
 
 
-def test_tuple_without_positives(tmp_path):
-    _make_clouds(tmp_path, "run", [1, 2])
-    queries = {0: {"query": "run/pointcloud_20m/1.bin", "positives": [1], "negatives": []},
-               1: {"query": "run/pointcloud_20m/2.bin", "positives": [], "negatives": []}}
-    pkl = tmp_path / "nopos.pickle"
-    pkl.write_bytes(pickle.dumps(queries))
-    with pytest.raises(DataError, match=r"nopos\.pickle: tuple 1 has no positives"):
-        load_training_tuples(pkl)
+def test_tuple_without_positives_loads_as_published(tmp_path, caplog):
+    # PointNetVLAD's construct_query_dict writes an isolated submap as an entry with no positives;
+    # the public trainers skip it as an anchor and keep it as the others' negative.
+    _make_clouds(tmp_path, "run", [1, 2, 3, 4, 5, 6])
+    partner = {0: [1], 1: [0], 2: [3], 3: [2], 4: [], 5: []}
+    queries = {i: {"query": f"run/pointcloud_20m/{i + 1}.bin", "positives": partner[i],
+                   "negatives": [j for j in range(6) if j != i and j not in partner[i]]} for i in range(6)}
+    pkl = tmp_path / "training_queries_baseline.pickle"
+    pkl.write_bytes(pickle.dumps(queries, protocol=2))
+    with caplog.at_level("WARNING", logger="lifelongpr.data.benchmark"):
+        tuples = load_training_tuples(pkl)
+    assert [t.id for t in tuples] == list(range(6))  # nothing dropped, nothing re-indexed
+    assert tuples[4].positives.size == 0 and tuples[5].positives.size == 0
+    warnings = [r.getMessage() for r in caplog.records if r.levelname == "WARNING"]
+    assert len(warnings) == 1 and "2 of 6 training tuples have no positives" in warnings[0]
+
+    from lifelongpr.data.loader import PairBatchSampler, TrainingSource, build_masks
+
+    source = TrainingSource("oxford", tuples)
+    sampler = PairBatchSampler([source], batch_size=4, seed=0)
+    anchors = {a for epoch in range(5) for batch in sampler.batches_for_epoch(epoch) for _, a, _ in batch}
+    assert anchors and anchors <= {0, 1, 2, 3}
+    _, negatives = build_masks([source], [0, 0, 0], [0, 4, 5])
+    assert negatives[0, 1] and negatives[0, 2]  # still the others' negatives
+
+
+def test_training_tuple_flavour_without_positives(tmp_path, caplog):
+    _make_clouds(tmp_path, "run", [1, 2, 3])
+    with _StandInModule() as cls:
+        data = {i: cls(i, i + 1, f"run/pointcloud_20m/{i + 1}.bin",
+                       np.array([1 - i], dtype=np.int64) if i < 2 else np.zeros(0, dtype=np.int64),
+                       np.array([0, 1] if i < 2 else [2], dtype=np.int64), np.array([0.0, 100.0 * i]))
+                for i in range(3)}
+        (tmp_path / "DCC_train.pickle").write_bytes(pickle.dumps(data, protocol=pickle.HIGHEST_PROTOCOL))
+    with caplog.at_level("WARNING", logger="lifelongpr.data.benchmark"):
+        tuples = load_training_tuples(tmp_path / "DCC_train.pickle")
+    assert len(tuples) == 3 and tuples[2].positives.size == 0
+    assert any("1 of 3 training tuples have no positives" in r.getMessage() for r in caplog.records)
 
 
 def test_missing_referenced_file(tmp_path):

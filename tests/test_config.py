@@ -65,6 +65,13 @@ def test_shipped_protocols_load(tmp_path):
     dcc = seq1.environment("dcc")
     assert dcc.evaluation[0].mode == "single-session" and dcc.thresholds.negative == 20
     assert load_protocol("seq2", data_root=tmp_path).environment("hankou").thresholds.positive == 15
+    # the file names InCloud's generating_queries scripts write (and its 4-step.yaml reads)
+    names = {env.name: (env.train.name, [e.database.name for e in env.evaluation]) for env in seq1.environments}
+    assert names["oxford"] == ("Oxford_train_queries.pickle", ["Oxford_evaluation_database.pickle"])
+    assert names["dcc"] == ("DCC_train.pickle", ["DCC_02_evaluation_database.pickle",
+                                                 "DCC_03_evaluation_database.pickle"])
+    assert names["inhouse"][0] == "In-house_train_queries.pickle"
+    assert seq1.environment("oxford").evaluation[0].query.name == "Oxford_evaluation_query.pickle"
     with pytest.raises(ConfigError, match="missing data file"):
         check_protocol_data(seq1)
 

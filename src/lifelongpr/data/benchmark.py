@@ -15,6 +15,10 @@ Training pickles come in two flavours (REFERENCE.md section 1), both read by
   instance ``__dict__``. We never import that module: the name maps to :class:`_PickledTrainingTuple`,
   a stand-in that only records the state.
 
+Entries without positives (PointNetVLAD's ``construct_query_dict`` writes them for isolated submaps)
+are loaded as they are: they are never anchors, as in the public trainers, but still serve as the
+other tuples' positives and negatives. One warning line gives their count.
+
 Evaluation pickles (:func:`load_evaluation_sets`):
 
 * multi-session (PointNetVLAD protocol; Oxford, In-house): a database pickle and a query pickle, each a
@@ -39,6 +43,7 @@ any other global raises :class:`UnsafePickleError` before anything is called.
 
 from __future__ import annotations
 
+import logging
 import pickle
 import re
 from dataclasses import dataclass
@@ -49,6 +54,8 @@ import numpy as np
 
 from ..errors import DataError
 from .clouds import PathLike, atomic_open
+
+log = logging.getLogger(__name__)
 
 __all__ = [
     "TrainingTuple", "EvaluationRun", "EvaluationSets", "UnsafePickleError", "safe_load_pickle",
@@ -430,6 +437,7 @@ def load_training_tuples(pickle_path: PathLike, root: Optional[PathLike] = None,
         raise DataError(f"{source}: the training pickle holds no tuples")
     resolver = PathResolver(_default_root(pickle_path, root), source, check_files)
     tuples: list[TrainingTuple] = []
+    isolated = 0
     for key, entry in items:
         where = f"tuple {key}"
         if isinstance(entry, _PickledTrainingTuple):
@@ -484,11 +492,15 @@ def load_training_tuples(pickle_path: PathLike, root: Optional[PathLike] = None,
             raise DataError(f"{source}: {where}: expected a dict or a TrainingTuple, got {type(entry).__name__}")
         positives = positives[positives != key]
         if positives.size == 0:
-            raise DataError(f"{source}: tuple {key} has no positives: every training tuple needs at "
-                            f"least one positive")
+            isolated += 1
         path = resolver.resolve(stored_path, where)
         tuples.append(TrainingTuple(id=key, timestamp=timestamp, path=path, positives=positives,
                                     non_negatives=non_negatives, position=position))
+    if isolated:
+        # PointNetVLAD's construct_query_dict writes such entries; the public trainers skip them as
+        # anchors, and so does our sampler (they still serve as others' positives and negatives)
+        log.warning("%s: %d of %d training tuples have no positives: they are never anchors, only "
+                    "others' positives and negatives", source, isolated, n)
     return tuples
 
 

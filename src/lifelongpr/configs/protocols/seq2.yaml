@@ -1,26 +1,28 @@
 # The paper's Seq2: Oxford -> Hankou -> Campus -> In-house (larger domain gaps) (real data).
-# Paths are relative to --data-root, a folder laid out as the public benchmark releases are:
-#   benchmark_datasets/{oxford,inhouse_datasets}/...   submaps (.bin) as the PointNetVLAD release has them
+# Paths are relative to --data-root, a folder laid out as the public releases are:
+#   benchmark_datasets/{oxford,inhouse_datasets}/...   submaps (.bin) of the PointNetVLAD release
 #   Wuhan/{Hankou,Campus}/...                           submaps (.npy, 4096x3, unit ball)
-#   pickles/                                            training and evaluation pickles
-# Pickle names follow the PointNetVLAD scripts (Oxford, In-house) and the MulRan scripts of the
-# InCloud release; rename them here if yours differ. Submap paths inside the pickles are resolved
-# under each environment's `root`, even when the pickle stores a foreign absolute path.
+#   pickles/{Oxford,Wuhan,In-house}/                    the pickles (docs/real-data.md lists which
+#                                                       script writes which file)
+# Oxford and In-house use the names InCloud's generating_queries/ scripts write (as seq1.yaml).
+# No public script writes the Wuhan pickles: the names below are the ones `lifelongpr prepare
+# --out pickles/Wuhan --name hankou` writes (<name>_train_queries.pickle,
+# <name>_evaluation_{database,query}.pickle); rename them here if yours differ.
 name: seq2
 description: Oxford RobotCar -> Wuhan Hankou -> Wuhan Campus -> In-house
 environments:
   - name: oxford
     root: benchmark_datasets
-    train: pickles/Oxford/training_queries_baseline.pickle
+    train: pickles/Oxford/Oxford_train_queries.pickle
     evaluation:
       - name: oxford
         mode: multi-session
-        database: pickles/Oxford/oxford_evaluation_database.pickle
-        query: pickles/Oxford/oxford_evaluation_query.pickle
+        database: pickles/Oxford/Oxford_evaluation_database.pickle
+        query: pickles/Oxford/Oxford_evaluation_query.pickle
     thresholds: {positive: 10, negative: 50, true_neighbour: 25}
   - name: hankou
     root: Wuhan
-    train: pickles/Wuhan/hankou_training_queries.pickle
+    train: pickles/Wuhan/hankou_train_queries.pickle
     evaluation:
       - name: hankou
         mode: multi-session
@@ -29,7 +31,7 @@ environments:
     thresholds: {positive: 15, negative: 60, true_neighbour: 25}
   - name: campus
     root: Wuhan
-    train: pickles/Wuhan/campus_training_queries.pickle
+    train: pickles/Wuhan/campus_train_queries.pickle
     evaluation:
       - name: campus
         mode: multi-session
@@ -38,7 +40,7 @@ environments:
     thresholds: {positive: 15, negative: 60, true_neighbour: 25}
   - name: inhouse
     root: benchmark_datasets
-    train: pickles/In-house/training_queries_refine.pickle
+    train: pickles/In-house/In-house_train_queries.pickle
     evaluation:
       - name: university
         mode: multi-session
