@@ -183,3 +183,134 @@ def test_atomic_write_keeps_old_file_on_error(tmp_path, cloud):
             raise RuntimeError("interrupted mid-write")
     assert path.read_bytes() == before
     assert sorted(os.listdir(tmp_path)) == ["keep.bin"]  # no temporary file left behind
+
+
+def _lzf_compress(data: bytes) -> bytes:
+    """A greedy LZF encoder (liblzf's stream format) to produce binary_compressed test files."""
+    out, literal, table, i, n = bytearray(), bytearray(), {}, 0, len(data)
+
+    def flush():
+        while literal:
+            chunk = literal[:32]
+            out.append(len(chunk) - 1)
+            out.extend(chunk)
+            del literal[:32]
+
+    while i < n:
+        key = data[i:i + 3] if i + 3 <= n else None
+        ref = table.get(key) if key is not None else None
+        if key is not None:
+            table[key] = i
+        if ref is not None and i - ref - 1 < 8192:
+            length, limit = 0, min(264, n - i)
+            while length < limit and data[ref + length] == data[i + length]:
+                length += 1
+            if length >= 3:
+                flush()
+                offset, code = i - ref - 1, length - 2
+                out.append((min(code, 7) << 5) | (offset >> 8))
+                if code >= 7:
+                    out.append(code - 7)
+                out.append(offset & 0xFF)
+                i += length
+                continue
+        literal.append(data[i])
+        i += 1
+    flush()
+    return bytes(out)
+
+
+def test_lzf_round_trip_with_overlapping_references():
+    from lifelongpr.data.clouds import lzf_decompress
+
+    rng = np.random.default_rng(3)
+    data = b"abcabcabcabcabcabcXYZ" * 40 + rng.integers(0, 4, 5000).astype(np.uint8).tobytes() + bytes(700)
+    packed = _lzf_compress(data)
+    assert len(packed) < len(data) / 2
+    assert lzf_decompress(packed, len(data)) == data
+    with pytest.raises(DataError, match="corrupt LZF"):
+        lzf_decompress(packed[:-3], len(data), "x.pcd")
+
+
+def test_pcd_binary_compressed(tmp_path, cloud):
+    # PCL's binary_compressed: two uint32 sizes, then LZF of the fields stored one after the other
+    n = len(cloud)
+    columns = [cloud[:, 0].astype("<f4"), cloud[:, 1].astype("<f4"), cloud[:, 2].astype("<f4"),
+               np.linspace(0, 1, n).astype("<f4")]
+    raw = b"".join(c.tobytes() for c in columns)
+    packed = _lzf_compress(raw)
+    header = _pcd_header(["x", "y", "z", "intensity"], [4, 4, 4, 4], ["F", "F", "F", "F"], [1, 1, 1, 1],
+                         n, "binary_compressed")
+    path = tmp_path / "c.pcd"
+    path.write_bytes(header.encode("ascii") + np.array([len(packed), len(raw)], "<u4").tobytes() + packed)
+    np.testing.assert_allclose(read_cloud(path), cloud, atol=1e-6)
+
+    from lifelongpr.data.clouds import read_scan
+
+    points, intensity = read_scan(path)
+    assert points.dtype == np.float64
+    np.testing.assert_allclose(intensity, np.linspace(0, 1, n), atol=1e-6)
+    bad = tmp_path / "d.pcd"
+    bad.write_bytes(header.encode("ascii") + np.array([len(packed), len(raw) + 4], "<u4").tobytes() + packed)
+    with pytest.raises(DataError, match=r"d\.pcd: PCD binary_compressed holds"):
+        read_cloud(bad)
+
+
+def test_georeferenced_las_keeps_float64(tmp_path):
+    import laspy
+
+    rng = np.random.default_rng(1)
+    local = rng.uniform(-20, 20, (500, 3))
+    origin = np.array([330000.0, 5800000.0, 120.0])
+    header = laspy.LasHeader(point_format=3, version="1.2")
+    header.scales = np.array([1e-3, 1e-3, 1e-3])
+    header.offsets = origin
+    las = laspy.LasData(header)
+    las.x, las.y, las.z = (local + origin).T
+    path = tmp_path / "geo.las"
+    las.write(str(path))
+    exact = read_cloud(path, dtype=np.float64)
+    assert exact.dtype == np.float64
+    np.testing.assert_allclose(exact - origin, local, atol=1e-3)  # the file's millimetre scale
+    rounded = read_cloud(path).astype(np.float64)  # float32: only about 0.5 m at y = 5.8e6
+    assert np.abs(rounded - exact)[:, 1].max() > 0.05
+
+
+def test_raw_bin_scans_kitti_and_benchmark(tmp_path):
+    from lifelongpr.data.clouds import read_scan
+
+    rng = np.random.default_rng(2)
+    scan = np.column_stack([rng.uniform(-50, 50, (999, 3)), rng.uniform(0, 1, 999)]).astype("<f4")
+    kitti = tmp_path / "000001.bin"
+    scan.tofile(kitti)  # 999 x 16 bytes: only the KITTI layout fits
+    points, intensity = read_scan(kitti)
+    np.testing.assert_allclose(points, scan[:, :3])
+    np.testing.assert_allclose(intensity, scan[:, 3])
+    both = tmp_path / "000002.bin"
+    scan[:996].tofile(both)  # 996 x 16 bytes = 664 x 24: both fit, only KITTI looks like coordinates
+    points, _ = read_scan(both)
+    assert points.shape == (996, 3)
+    benchmark = tmp_path / "000003.bin"
+    write_bin(benchmark, rng.uniform(-30, 30, (600, 3)))  # 14,400 bytes: fits both layouts
+    points, intensity = read_scan(benchmark)
+    assert points.shape == (600, 3) and intensity is None
+    odd = tmp_path / "000004.bin"
+    odd.write_bytes(bytes(20))
+    with pytest.raises(DataError, match=r"000004\.bin: 20 bytes is neither"):
+        read_scan(odd)
+
+
+def test_read_submap_refuses_raw_and_metric_clouds(tmp_path, cloud):
+    from lifelongpr.data.clouds import read_submap
+
+    good = tmp_path / "good.bin"
+    write_bin(good, np.resize(cloud, (POINTS_PER_SUBMAP, 3)))
+    assert read_submap(good).shape == (POINTS_PER_SUBMAP, 3)
+    short = tmp_path / "short.bin"
+    write_bin(short, cloud)
+    with pytest.raises(DataError, match=r"short\.bin: not a benchmark submap: found 64 points.*--recipe"):
+        read_submap(short)
+    metric = tmp_path / "metric.npy"
+    write_npy(metric, np.resize(cloud, (POINTS_PER_SUBMAP, 3)) * 30.0)
+    with pytest.raises(DataError, match=r"metric\.npy: .*metric, not normalised.*--recipe"):
+        read_submap(metric)

@@ -80,8 +80,9 @@ def test_tuple_dataset_reads_npy_with_read_cloud_and_caches(tmp_path, monkeypatc
     assert len(calls) == 3  # cached
     ds[0].zero_()  # a caller's in-place change never reaches the cache
     np.testing.assert_allclose(ds[0].numpy(), clouds[0], rtol=1e-6, atol=1e-6)
-    # default reader is read_cloud
-    assert torch.equal(TupleDataset(tuples)[1], ds[1])
+    # the default reader is read_submap: a 32-point cloud is no benchmark submap
+    with pytest.raises(DataError, match=r"1\.npy: not a benchmark submap: found 32 points.*--recipe"):
+        TupleDataset(tuples)[1]
     with pytest.raises(IndexError):
         ds[3]
 

@@ -28,6 +28,7 @@ def add_arguments(parser) -> None:
 
 
 def run(args) -> int:
+    from ..data.clouds import read_submap
     from ..errors import LifelongPRError
     from ..inference import PlaceIndex, PlaceRecognizer
 
@@ -37,6 +38,8 @@ def run(args) -> int:
             raise LifelongPRError(f"--plot {plot}: folder {plot.parent} does not exist")
         if len(args.cloud) != 1:
             raise LifelongPRError(f"--plot draws one query: give exactly one --cloud (got {len(args.cloud)})")
+    # every query cloud is read (and a raw or metric one refused) before anything is written
+    clouds = [(str(Path(cloud)), read_submap(cloud)) for cloud in args.cloud]
     recognizer = PlaceRecognizer(args.ckpt, device=args.device)
     if args.map.endswith(".npz"):
         recognizer.index = PlaceIndex.load(args.map)
@@ -44,14 +47,13 @@ def run(args) -> int:
         recognizer.build_map_from_pickle(args.map, root=args.root, run=args.run)
     if args.save_index:
         recognizer.index.save(args.save_index)
-    for cloud in args.cloud:
+    for name, cloud in clouds:
         places = recognizer.recognise(cloud, args.k)
-        answer = {"cloud": str(Path(cloud)), "places": places}
+        answer = {"cloud": name, "places": places}
         if args.plot is not None:
-            from ..data.clouds import read_cloud
             from ..inference.plot import plot_retrieval
 
-            answer["plot"] = str(plot_retrieval(read_cloud(cloud), places, args.plot, args.position,
-                                                args.radius, query_name=Path(cloud).name))
+            answer["plot"] = str(plot_retrieval(cloud, places, args.plot, args.position,
+                                                args.radius, query_name=Path(name).name))
         print(json.dumps(answer))
     return 0

@@ -10,8 +10,9 @@ Supported formats (by file extension, case-insensitive):
 ``.ply``
     A ``vertex`` element with ``x``, ``y``, ``z`` properties (read with ``plyfile``).
 ``.pcd``
-    Point Cloud Library files, ``DATA ascii`` or ``DATA binary`` with ``x y z`` fields (our own
-    reader; ``binary_compressed`` is refused with a clear error).
+    Point Cloud Library files, ``DATA ascii``, ``binary`` or ``binary_compressed`` (the PCL and ROS
+    default: LZF-compressed, fields stored one after the other) with ``x y z`` fields (our own
+    reader and LZF decoder, :func:`lzf_decompress`).
 ``.las`` / ``.laz``
     Read with ``laspy`` (scaled x, y, z); ``.laz`` needs a LAZ backend (``pip install 'laspy[lazrs]'``).
 
@@ -28,7 +29,18 @@ divide by the submap's radius, so its clouds span about +-0.025 instead of [-1, 
 * otherwise the factor is 1 (the cloud is returned as stored).
 
 Metric clouds (coordinates in metres) are not normalised by this module: submaps of the benchmark
-format are expected to be normalised already.
+format are expected to be normalised already. :func:`read_submap` (what training, ``eval`` and
+``query`` read through) refuses a cloud that is not a benchmark submap -- another point count, or
+coordinates far outside the normalised range -- naming the file, what it found, and
+``lifelongpr prepare --recipe``, which builds submaps from raw scans.
+
+Raw scans (:func:`read_scan`, for ``prepare --recipe``) keep float64 and their per-point intensity
+where the format has one; a ``.bin`` scan may be KITTI's float32 x, y, z, intensity or the
+benchmark's float64 x, y, z.
+
+Precision: :func:`read_cloud` returns float32 by default, which holds georeferenced coordinates
+(a LAS file's y near 5.8e6) only to about 0.5 m: pass ``dtype=np.float64`` and centre before any
+cast, as the recipes do.
 
 Writers (:func:`write_bin`, :func:`write_npy`) are atomic: they write a temporary file in the
 destination folder and ``os.replace`` it, so an existing file is never left half-written.
@@ -60,6 +72,12 @@ MULRAN_RESCALE = 1000.0 / 25.0
 SUPPORTED_EXTENSIONS = (".bin", ".npy", ".ply", ".pcd", ".las", ".laz")
 
 _BIN_DTYPE = np.dtype("<f8")
+
+NORMALISED_LIMIT = 2.0
+"""Largest absolute coordinate of a benchmark submap (all four conventions stay within 1; metric
+clouds reach tens of metres)."""
+
+BIN_FORMATS = ("auto", "kitti", "benchmark")
 
 
 # --------------------------------------------------------------------------------------------
@@ -169,7 +187,7 @@ def _read_npy(path: Path) -> np.ndarray:
         raise DataError(f"{path}: expected a numeric array, got dtype {data.dtype}")
     if data.ndim != 2 or data.shape[1] not in (3, 4):
         raise DataError(f"{path}: expected an array of shape (N, 3) or (N, 4), got {data.shape}")
-    return data[:, :3]
+    return data
 
 
 def _read_ply(path: Path) -> np.ndarray:
@@ -189,7 +207,11 @@ def _read_ply(path: Path) -> np.ndarray:
     missing = [axis for axis in "xyz" if axis not in names]
     if missing:
         raise DataError(f"{path}: the 'vertex' element lacks properties {missing}; expected x, y, z")
-    return np.stack([np.asarray(vertex[axis], dtype=np.float64) for axis in "xyz"], axis=1)
+    columns = [np.asarray(vertex[axis], dtype=np.float64) for axis in "xyz"]
+    intensity = next((n for n in _PCD_INTENSITY if n in names), None)
+    if intensity is not None:
+        columns.append(np.asarray(vertex[intensity], dtype=np.float64))
+    return np.stack(columns, axis=1)
 
 
 _PCD_TYPES = {("F", 4): "f4", ("F", 8): "f8", ("I", 1): "i1", ("I", 2): "i2", ("I", 4): "i4",
@@ -271,8 +293,88 @@ def _read_pcd(path: Path) -> np.ndarray:
                 f"{path}: PCD binary data is truncated: expected {needed} bytes for {n_points} points, "
                 f"got {len(raw) - offset}")
         records = np.frombuffer(raw, dtype=dtype, count=n_points, offset=offset)
-        return np.stack([records[axis].astype(np.float64) for axis in "xyz"], axis=1)
-    raise DataError(f"{path}: unsupported PCD DATA {data_kind!r}; expected 'ascii' or 'binary'")
+        return _pcd_columns(records, path)
+    if data_kind == "binary_compressed":
+        if len(raw) - offset < 8:
+            raise DataError(f"{path}: PCD binary_compressed data lacks its 8-byte size header")
+        packed, unpacked = np.frombuffer(raw, dtype="<u4", count=2, offset=offset)
+        body = raw[offset + 8: offset + 8 + int(packed)]
+        if len(body) != int(packed):
+            raise DataError(f"{path}: PCD binary_compressed data is truncated: header says {int(packed)} "
+                            f"compressed bytes, the file holds {len(body)}")
+        dtype = np.dtype(dtype_fields)
+        if int(unpacked) != n_points * dtype.itemsize:
+            raise DataError(f"{path}: PCD binary_compressed holds {int(unpacked)} bytes uncompressed; "
+                            f"expected {n_points * dtype.itemsize} for {n_points} points")
+        data = lzf_decompress(body, int(unpacked), str(path))
+        # binary_compressed stores each field for all points, one field after the other
+        columns_out, start = {}, 0
+        for name in dtype.names:
+            field = dtype.fields[name][0]
+            size = field.itemsize * n_points
+            columns_out[name] = np.frombuffer(data, dtype=field, count=n_points, offset=start)
+            start += size
+        return _pcd_columns(columns_out, path)
+    raise DataError(f"{path}: unsupported PCD DATA {data_kind!r}; expected 'ascii', 'binary' or "
+                    f"'binary_compressed'")
+
+
+_PCD_INTENSITY = ("intensity", "reflectance", "i")
+
+
+def _pcd_columns(records, path: Path) -> np.ndarray:
+    """x, y, z (float64) and, when the file has one, intensity as a fourth column."""
+    names = records.dtype.names if hasattr(records, "dtype") else tuple(records)
+    columns = [np.asarray(records[axis], dtype=np.float64).reshape(-1) for axis in "xyz"]
+    intensity = next((n for n in _PCD_INTENSITY if n in names), None)
+    if intensity is not None and np.asarray(records[intensity]).ndim == 1:
+        columns.append(np.asarray(records[intensity], dtype=np.float64))
+    return np.stack(columns, axis=1)
+
+
+def lzf_decompress(data: bytes, size: int, source: str = "LZF data") -> bytes:
+    """Decompress LZF (liblzf's format, as PCL's binary_compressed uses it) into ``size`` bytes.
+
+    Each control byte starts either a literal run (``ctrl < 32``: the next ``ctrl + 1`` bytes) or a
+    back reference (length ``ctrl >> 5``, 7 meaning "add the next byte", plus 2; offset from the
+    low 5 bits and the following byte, plus 1) that may overlap the bytes it produces.
+    """
+    out = bytearray(size)
+    ip, op, n = 0, 0, len(data)
+    try:
+        while ip < n:
+            ctrl = data[ip]
+            ip += 1
+            if ctrl < 32:
+                length = ctrl + 1
+                if ip + length > n or op + length > size:
+                    raise IndexError("literal run past the end")
+                out[op:op + length] = data[ip:ip + length]
+                ip += length
+                op += length
+                continue
+            length = ctrl >> 5
+            if length == 7:
+                length += data[ip]
+                ip += 1
+            ref = op - ((ctrl & 0x1F) << 8) - data[ip] - 1
+            ip += 1
+            length += 2
+            if ref < 0 or op + length > size:
+                raise IndexError("back reference outside the output")
+            if ref + length <= op:
+                out[op:op + length] = out[ref:ref + length]
+            else:  # overlapping: the pattern repeats with period op - ref
+                period = op - ref
+                chunk = bytes(out[ref:op])
+                reps = -(-length // period)
+                out[op:op + length] = (chunk * reps)[:length]
+            op += length
+    except IndexError as exc:
+        raise DataError(f"{source}: corrupt LZF data ({exc})") from None
+    if op != size:
+        raise DataError(f"{source}: corrupt LZF data: decompressed {op} bytes, expected {size}")
+    return bytes(out)
 
 
 def _read_las(path: Path) -> np.ndarray:
@@ -285,27 +387,20 @@ def _read_las(path: Path) -> np.ndarray:
     except Exception as exc:  # laspy raises LaspyException and friends
         hint = " (.laz needs a backend: pip install 'laspy[lazrs]')" if path.suffix.lower() == ".laz" else ""
         raise DataError(f"{path}: cannot read LAS/LAZ file ({exc}){hint}") from exc
-    return np.stack([np.asarray(las.x, dtype=np.float64), np.asarray(las.y, dtype=np.float64),
-                     np.asarray(las.z, dtype=np.float64)], axis=1)
+    # las.x/y/z apply the header's scale and offset in float64: exact for georeferenced files
+    columns = [np.asarray(las.x, dtype=np.float64), np.asarray(las.y, dtype=np.float64),
+               np.asarray(las.z, dtype=np.float64)]
+    if "intensity" in las.point_format.dimension_names:
+        columns.append(np.asarray(las.intensity, dtype=np.float64) / 65535.0)
+    return np.stack(columns, axis=1)
 
 
 _READERS = {".bin": _read_bin, ".npy": _read_npy, ".ply": _read_ply, ".pcd": _read_pcd,
             ".las": _read_las, ".laz": _read_las}
 
 
-def read_cloud(path: PathLike, expected_points: Optional[int] = None, rescale: bool = True,
-               min_points: int = 1, drop_non_finite: bool = False) -> np.ndarray:
-    """Read a submap as an (N, 3) float32 array of x, y, z.
-
-    ``expected_points``: if given, the cloud must have exactly that many points (e.g.
-    :data:`POINTS_PER_SUBMAP`). ``min_points``: the fewest points accepted. ``rescale``: apply
-    :func:`detect_scale` (MulRan's /1000 clouds come back in [-1, 1]-like units).
-    ``drop_non_finite``: drop NaN/inf points (organised PCD clouds) instead of refusing the file.
-
-    Raises :class:`~lifelongpr.errors.DataError` naming the file for a missing file, an unknown
-    extension, a wrong size or shape, non-finite values or too few points.
-    """
-    p = Path(path)
+def _read_any(p: Path, bin_format: Optional[str] = None) -> np.ndarray:
+    """The file's points as float64 (N, 3) or (N, 4) (the fourth column: intensity), by extension."""
     ext = p.suffix.lower()
     reader = _READERS.get(ext)
     if reader is None:
@@ -314,16 +409,130 @@ def read_cloud(path: PathLike, expected_points: Optional[int] = None, rescale: b
     if not p.is_file():
         raise DataError(f"{p}: point-cloud file not found")
     try:
-        points = reader(p)
+        points = _read_bin_scan(p, bin_format) if ext == ".bin" and bin_format is not None else reader(p)
     except OSError as exc:
         raise DataError(f"{p}: cannot read file ({exc})") from exc
-    points = _validate(np.asarray(points, dtype=np.float64), p, expected_points, int(min_points),
-                       drop_non_finite)
+    points = np.asarray(points, dtype=np.float64)
+    if points.ndim != 2 or points.shape[1] < 3:
+        raise DataError(f"{p}: expected points of shape (N, 3), got {points.shape}")
+    return points
+
+
+def read_cloud(path: PathLike, expected_points: Optional[int] = None, rescale: bool = True,
+               min_points: int = 1, drop_non_finite: bool = False,
+               dtype: "np.typing.DTypeLike" = np.float32) -> np.ndarray:
+    """Read a submap as an (N, 3) array of x, y, z (float32 unless ``dtype`` says otherwise).
+
+    ``expected_points``: if given, the cloud must have exactly that many points (e.g.
+    :data:`POINTS_PER_SUBMAP`). ``min_points``: the fewest points accepted. ``rescale``: apply
+    :func:`detect_scale` (MulRan's /1000 clouds come back in [-1, 1]-like units).
+    ``drop_non_finite``: drop NaN/inf points (organised PCD clouds) instead of refusing the file.
+    ``dtype``: float32 (what the models take) holds georeferenced coordinates only to about 0.5 m;
+    ``np.float64`` returns them exactly as read.
+
+    Raises :class:`~lifelongpr.errors.DataError` naming the file for a missing file, an unknown
+    extension, a wrong size or shape, non-finite values or too few points.
+    """
+    p = Path(path)
+    points = _validate(_read_any(p)[:, :3], p, expected_points, int(min_points), drop_non_finite)
     if rescale:
         factor = detect_scale(points)
         if factor != 1.0:
             points = points * factor
-    return points.astype(np.float32)
+    return points.astype(dtype)
+
+
+def submap_problem(points: np.ndarray, expected_points: int = POINTS_PER_SUBMAP) -> Optional[str]:
+    """What makes ``points`` (after :func:`detect_scale`) not a benchmark submap, or None."""
+    pts = np.asarray(points)
+    if pts.ndim != 2 or pts.shape[1] != 3:
+        return f"an array of shape {pts.shape}"
+    extent = float(np.max(np.abs(pts))) if pts.size else 0.0
+    if len(pts) != int(expected_points):
+        return (f"{len(pts)} points (largest coordinate {extent:.3g}); a submap has exactly "
+                f"{int(expected_points)}")
+    if extent > NORMALISED_LIMIT:
+        return (f"coordinates up to {extent:.3g} (metric, not normalised: submaps lie within about "
+                f"[-1, 1])")
+    return None
+
+
+def check_submap(points: np.ndarray, source: str, expected_points: int = POINTS_PER_SUBMAP) -> np.ndarray:
+    """``points`` unchanged if they form a benchmark submap, else a DataError naming ``source``."""
+    problem = submap_problem(points, expected_points)
+    if problem is not None:
+        raise DataError(f"{source}: not a benchmark submap: found {problem}. Build submaps from raw "
+                        f"scans with `lifelongpr prepare --recipe NAME` (mulran, oxford, inhouse, wuhan)")
+    return points
+
+
+def read_submap(path: PathLike, expected_points: int = POINTS_PER_SUBMAP) -> np.ndarray:
+    """A benchmark submap as (expected_points, 3) float32, refusing raw or metric clouds.
+
+    What training, ``eval`` and ``query`` read: a cloud of another point count, or one whose
+    coordinates are metric rather than normalised, is an error naming the file, what was found
+    and ``prepare --recipe`` (instead of a crash on uneven batches, or a wrong place returned).
+    """
+    return check_submap(read_cloud(path), str(Path(path)), expected_points)
+
+
+def _read_bin_scan(path: Path, bin_format: str) -> np.ndarray:
+    """A raw ``.bin`` scan: KITTI's float32 x, y, z, intensity, or the benchmark's float64 x, y, z.
+
+    ``auto`` takes the layout the file size allows; when both fit (sizes divisible by 48) it takes
+    the one whose values look like coordinates (finite, below 1e5 m) and asks for ``bin_format``
+    when both or neither do.
+    """
+    if bin_format not in BIN_FORMATS:
+        raise DataError(f"{path}: bin format {bin_format!r} unknown; expected one of {', '.join(BIN_FORMATS)}")
+    size = path.stat().st_size
+    fits = {"kitti": size % 16 == 0, "benchmark": size % 24 == 0}
+    if bin_format != "auto":
+        if not fits[bin_format]:
+            raise DataError(f"{path}: {size} bytes is not a whole number of "
+                            f"{'float32 x, y, z, intensity (16-byte)' if bin_format == 'kitti' else 'float64 x, y, z (24-byte)'} points")
+        candidates = [bin_format]
+    else:
+        candidates = [name for name, ok in fits.items() if ok]
+        if not candidates:
+            raise DataError(f"{path}: {size} bytes is neither float32 x 4 (KITTI, 16 bytes a point) nor "
+                            f"float64 x 3 (benchmark, 24 bytes a point)")
+
+    def parse(name: str) -> np.ndarray:
+        with np.errstate(invalid="ignore", over="ignore"):  # the wrong layout reads as garbage
+            if name == "kitti":
+                return np.fromfile(path, dtype="<f4").reshape(-1, 4).astype(np.float64)
+            return np.fromfile(path, dtype="<f8").reshape(-1, 3)
+
+    if len(candidates) == 1:
+        return parse(candidates[0])
+    plausible = []
+    for name in candidates:
+        points = parse(name)
+        xyz = points[:, :3]
+        if np.isfinite(xyz).all() and (np.abs(xyz).max() if xyz.size else 0.0) < 1e5:
+            plausible.append(points)
+    if len(plausible) != 1:
+        raise DataError(f"{path}: the .bin could be KITTI float32 x 4 or benchmark float64 x 3 "
+                        f"(size {size} fits both); choose one with --bin-format kitti|benchmark")
+    return plausible[0]
+
+
+def read_scan(path: PathLike, bin_format: str = "auto",
+              drop_non_finite: bool = True) -> tuple[np.ndarray, Optional[np.ndarray]]:
+    """A raw scan as float64 (N, 3) x, y, z in its own frame and its (N,) intensity (or None).
+
+    Kept float64 for the recipes, which centre before anything is cast (a georeferenced LAS file's
+    coordinates need it). NaN/inf points (organised clouds) are dropped by default.
+    """
+    p = Path(path)
+    points = _read_any(p, bin_format)
+    if drop_non_finite:
+        points = points[np.isfinite(points[:, :3]).all(axis=1)]
+    if len(points) == 0:
+        raise DataError(f"{p}: the scan holds no finite point")
+    intensity = points[:, 3].copy() if points.shape[1] > 3 else None
+    return np.ascontiguousarray(points[:, :3]), intensity
 
 
 # --------------------------------------------------------------------------------------------

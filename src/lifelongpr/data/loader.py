@@ -41,9 +41,9 @@ PairKey = tuple[int, int, int]  # (source index, anchor index, positive index)
 
 
 def _default_reader() -> Reader:
-    from .clouds import read_cloud  # imported lazily: the module lives beside this one
+    from .clouds import read_submap  # imported lazily: the module lives beside this one
 
-    return read_cloud
+    return read_submap
 
 
 def _as_index_array(values: Any, what: str, n: int) -> np.ndarray:
@@ -63,7 +63,7 @@ def _as_index_array(values: Any, what: str, n: int) -> np.ndarray:
 class TupleDataset(torch.utils.data.Dataset):
     """Clouds of a list of tuples: ``dataset[i] -> torch.float32 (N, 3)``.
 
-    ``reader(path) -> (N, 3)`` defaults to :func:`lifelongpr.data.clouds.read_cloud`. ``cache``:
+    ``reader(path) -> (N, 3)`` defaults to :func:`lifelongpr.data.clouds.read_submap`. ``cache``:
     False (read every time), True (a private in-memory cache) or a dict shared between datasets
     (e.g. by a trainer across epochs and stages); the cache is keyed by the cloud's path.
     Clouds are small (4096 x 3 float32 = 48 KiB). Callers get a fresh copy so an in-place change

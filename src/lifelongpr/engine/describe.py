@@ -17,11 +17,12 @@ def compute_descriptors(model: torch.nn.Module, paths: Sequence[str], device: to
                         cache: dict | None = None) -> np.ndarray:
     """(len(paths), d) float32 descriptors of the clouds at ``paths`` (model put in eval mode).
 
-    ``cache`` (path -> cloud array) avoids re-reading the same files stage after stage.
+    ``cache`` (path -> cloud array) avoids re-reading the same files stage after stage. The default
+    reader refuses a cloud that is not a benchmark submap (point count, metric scale), naming it.
     """
-    from ..data.clouds import read_cloud
+    from ..data.clouds import read_submap
 
-    reader = reader or read_cloud
+    reader = reader or read_submap
     was_training = model.training
     model.eval()
     out = []

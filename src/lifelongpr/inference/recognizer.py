@@ -64,11 +64,16 @@ class PlaceRecognizer:
         return self.build_map(paths, positions)
 
     def recognise(self, cloud, k: int = 5) -> list[dict]:
-        """The ``k`` nearest places of one cloud (an array or a path)."""
-        from ..data.clouds import read_cloud
+        """The ``k`` nearest places of one cloud (an array or a path).
+
+        The cloud must be a benchmark submap like the map's (4096 normalised points): a raw or
+        metric cloud is refused, naming it, instead of answering with a wrong place."""
+        from ..data.clouds import check_submap, read_submap
 
         if self.index is None:
             raise RuntimeError("no map: call build_map / build_map_from_pickle or set .index first")
         if isinstance(cloud, (str, Path)):
-            cloud = read_cloud(cloud)
+            cloud = read_submap(cloud)
+        else:
+            cloud = check_submap(np.asarray(cloud, dtype=np.float32), "the query cloud")
         return self.index.search(self.describe(cloud), k)[0]
