@@ -8,6 +8,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -220,11 +221,29 @@ def test_train_eval_and_query(protocol, trained, tmp_path, capsys):
     results = json.loads((trained / "results.json").read_text())
     assert results["environments"] == ["oxford"] and len(results["recall_matrix"]) == 1
     capsys.readouterr()
-    assert main(["eval", "--ckpt", str(trained / "model.pt"), "--protocol", str(protocol),
+    # eval reads only the evaluation pickles: a protocol whose training pickle is absent still works
+    import yaml
+
+    data = yaml.safe_load(protocol.read_text())
+    data["data_root"] = str(protocol.parent.resolve())
+    for env in data["environments"]:
+        env["train"] = "no-such-training.pickle"
+    eval_only = tmp_path / "eval-only.yaml"
+    eval_only.write_text(yaml.safe_dump(data))
+    assert main(["eval", "--ckpt", str(trained / "model.pt"), "--protocol", str(eval_only),
                  "--env", "oxford", "--quiet"]) == 0
-    report = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    out = capsys.readouterr().out
+    assert len(out.splitlines()) == 1  # the JSON line alone on stdout
+    report = json.loads(out)
     assert report["oxford"]["recall@1"] == pytest.approx(results["recall_matrix"][0][0])
     assert len(report["oxford"]["recall@N"]) == 25
+    counts = report["oxford"]["sets"]["oxford"]
+    assert isinstance(counts["queries"], int) and isinstance(counts["pairs"], int)
+    # without --quiet the per-environment line goes to stderr, stdout stays the JSON line
+    assert main(["eval", "--ckpt", str(trained / "model.pt"), "--protocol", str(eval_only),
+                 "--env", "oxford", "--json"]) == 0
+    captured = capsys.readouterr()
+    assert json.loads(captured.out) == report and "oxford: Recall@1" in captured.err
 
     from lifelongpr.data.benchmark import load_evaluation_sets
 
@@ -243,6 +262,17 @@ def test_train_eval_and_query(protocol, trained, tmp_path, capsys):
                  "-k", "3"]) == 0
     again = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert [p["path"] for p in again["places"]] == [p["path"] for p in answer["places"]]
+    # a metric cloud (a raw scan in metres) against the normalised map: refused, naming it, nothing written
+    from lifelongpr.data.clouds import read_cloud, write_npy
+
+    metric = tmp_path / "metric.npy"
+    write_npy(metric, read_cloud(cloud).astype(np.float64) * 25.0)
+    other_index = tmp_path / "never.npz"
+    assert main(["query", "--ckpt", str(trained / "model.pt"), "--map", str(database), "--root", str(root),
+                 "--save-index", str(other_index), "--cloud", str(metric)]) == 2
+    err = capsys.readouterr().err
+    assert str(metric) in err and "metric, not normalised" in err and "--recipe" in err
+    assert not other_index.exists()
 
 
 def test_checkpoint_of_wrong_kind_is_refused(trained, capsys):
@@ -315,3 +345,35 @@ def test_transfer_refuses_a_model_of_several_environments(protocol, tmp_path, ca
     assert "exactly one environment" in capsys.readouterr().err
     with pytest.raises(Exception, match="several models trained on"):
         transfer_summary(["a", "a"], ["a"], [[1.0], [2.0]])
+
+
+def test_training_set_without_negatives_warns(protocol, tmp_path, caplog):
+    """Every submap within the negative radius: the loss is 0 all along, and the user is told so."""
+    import yaml
+
+    from lifelongpr.data.benchmark import load_training_tuples, write_training_tuples
+
+    root = protocol.parent / "oxford-like"
+    tuples = load_training_tuples(root / "training_queries.pickle", root=root)
+    everything = np.arange(len(tuples), dtype=np.int64)
+    for t in tuples:
+        t.non_negatives = everything
+    crowded = tmp_path / "crowded.pickle"
+    write_training_tuples(crowded, tuples)
+    data = yaml.safe_load(protocol.read_text())
+    data["data_root"] = str(protocol.parent.resolve())
+    data["environments"] = data["environments"][:1]
+    data["environments"][0]["train"] = str(crowded)
+    path = tmp_path / "crowded.yaml"
+    path.write_text(yaml.safe_dump(data))
+    args = ["train", "--protocol", str(path), "--env", "oxford", "--backbone", "minkloc3d",
+            "--out", str(tmp_path / "run"), "--quiet"]
+    for item in FAST + ["train.epochs=1", "train.milestones=[]"]:
+        args += ["--set", item]
+    with caplog.at_level("WARNING"):
+        assert main(args) == 0
+    messages = [r.getMessage() for r in caplog.records if r.levelname == "WARNING"]
+    assert any(m.startswith("environment oxford") and f"{len(tuples)} of {len(tuples)} training tuples "
+               "have no negatives" in m for m in messages)
+    assert any(m.startswith("environment oxford, stage 0") and "no batch held a valid triplet" in m
+               for m in messages)

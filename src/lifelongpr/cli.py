@@ -3,12 +3,17 @@
 Each subcommand lives in ``lifelongpr.commands.<name>`` and defines ``HELP`` (one line),
 ``add_arguments(parser)`` and ``run(args) -> int``. Modules are imported only when their command
 runs, so ``lifelongpr metrics`` does not pay for importing torch.
+
+Every subcommand takes ``--quiet`` (added here, so that it means the same everywhere): no progress
+bars and no status lines; the command's result (its JSON line, a table it was asked for) still goes
+to stdout, warnings and errors to stderr.
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib
+import re
 import sys
 
 from .errors import LifelongPRError
@@ -30,6 +35,39 @@ COMMANDS = {
     "query": "describe a cloud with a trained model and find its nearest places in a map",
     "validation-split": "hold out a validation split of every environment's training runs, as a protocol",
 }
+
+
+QUIET_HELP = ("no progress bars and no status lines: only the result (JSON line or requested table) "
+              "goes to stdout; warnings and errors go to stderr")
+
+
+_NEGATIVE_VALUE = re.compile(r"^-\d|^-\.\d")
+
+
+def join_negative_values(parser: argparse.ArgumentParser, argv: list[str]) -> list[str]:
+    """``--opt -20,0,6`` -> ``--opt=-20,0,6`` for options that take one value.
+
+    argparse reads a token starting with ``-`` as an option unless it is a plain negative number,
+    so a value such as a test region south-west of the origin would need the ``=`` form.
+    """
+    takes_value = {opt for action in parser._actions if action.option_strings and action.nargs is None
+                   and not isinstance(action, (argparse._StoreConstAction, argparse._CountAction,
+                                               argparse._HelpAction, argparse._VersionAction))
+                   for opt in action.option_strings}
+    out: list[str] = []
+    i = 0
+    while i < len(argv):
+        token = argv[i]
+        if token == "--":  # everything after it is positional
+            out.extend(argv[i:])
+            break
+        if token in takes_value and i + 1 < len(argv) and _NEGATIVE_VALUE.match(argv[i + 1]):
+            out.append(f"{token}={argv[i + 1]}")
+            i += 2
+            continue
+        out.append(token)
+        i += 1
+    return out
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -63,8 +101,16 @@ def _add_verbosity_arguments(sub: argparse.ArgumentParser) -> None:
         sub.add_argument("-v", "--verbose", action="count", default=0,
                          help="more output: every epoch's line and debug messages")
     if "--quiet" not in known:
-        sub.add_argument("--quiet", action="store_true",
-                         help="warnings and errors only, no progress bars")
+        sub.add_argument("--quiet", action="store_true", help=QUIET_HELP)
+
+
+def command_parser(name: str):
+    """(module, argument parser) of the subcommand ``name``, with the shared ``-v`` and ``--quiet``."""
+    module = importlib.import_module(f"lifelongpr.commands.{name.replace('-', '_')}")
+    sub = argparse.ArgumentParser(prog=f"lifelongpr {name}", description=COMMANDS[name])
+    module.add_arguments(sub)
+    _add_verbosity_arguments(sub)
+    return module, sub
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -79,11 +125,8 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 2
     name = argv[0]
-    module = importlib.import_module(f"lifelongpr.commands.{name.replace('-', '_')}")
-    sub = argparse.ArgumentParser(prog=f"lifelongpr {name}", description=COMMANDS[name])
-    module.add_arguments(sub)
-    _add_verbosity_arguments(sub)
-    args = sub.parse_args(argv[1:])
+    module, sub = command_parser(name)
+    args = sub.parse_args(join_negative_values(sub, argv[1:]))
     quiet = verbosity < 0 or bool(getattr(args, "quiet", False))
     verbosity = -1 if quiet else verbosity + int(getattr(args, "verbose", 0) or 0)
     configure_logging(verbosity)

@@ -24,7 +24,6 @@ def add_run_arguments(parser: argparse.ArgumentParser, method: bool = True) -> N
     parser.add_argument("--seed", type=int, default=None)
     add_device_argument(parser, default=None)
     parser.add_argument("--precision", default=None, choices=["fp32", "bf16", "auto"])
-    parser.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
 def add_device_argument(parser: argparse.ArgumentParser, default: str | None = "auto") -> None:

@@ -24,13 +24,12 @@ from ._common import add_device_argument
 
 def add_arguments(parser) -> None:
     parser.add_argument("--out", default="lifelongpr-demo", help="output folder (default ./lifelongpr-demo)")
-    parser.add_argument("--config", default=None, help="demo settings YAML (default: the shipped demo.yaml)")
+    parser.add_argument("--config", default=None, help="demo settings YAML (a path or a shipped experiment name; default: demo)")
     parser.add_argument("--methods", default=None, help="comma-separated methods (default from the config)")
     parser.add_argument("--seeds", type=int, nargs="+", default=None, metavar="SEED",
                         help="training seeds (default: the config's seed); two or more give intervals "
                              "and paired tests, each seed costing one more demo's training time")
     add_device_argument(parser)
-    parser.add_argument("--quiet", action="store_true")
 
 
 def run(args) -> int:
@@ -40,7 +39,8 @@ def run(args) -> int:
     from ..evaluation.report import write_report
     from ._common import assemble_config
 
-    settings = read_yaml(args.config or resolve_config_file("demo", "experiments"))
+    say = (lambda *_: None) if args.quiet else print  # status lines; the table is the result
+    settings = read_yaml(resolve_config_file(args.config or "demo", "experiments"))
     out = Path(args.out)
     started = time.perf_counter()
     data_dir = out / "data"
@@ -50,7 +50,7 @@ def run(args) -> int:
     seeds = list(dict.fromkeys(args.seeds)) if args.seeds else [data_seed]
     if len(seeds) != len(args.seeds or seeds):
         raise ConfigError(f"--seeds: a seed is given twice ({' '.join(map(str, args.seeds))})")
-    print(f"[demo] generating {settings['protocol']} ({settings['scale']} scale) in {data_dir}")
+    say(f"[demo] generating {settings['protocol']} ({settings['scale']} scale) in {data_dir}")
     summary = generate_protocol(settings["protocol"], data_dir, scale=settings["scale"],
                                 seed=data_seed, progress=not args.quiet)
     protocol_path = summary["path"]
@@ -77,7 +77,7 @@ def run(args) -> int:
             ns.overrides.append(f"base_model={base_model}")
         run = LifelongRun(assemble_config(ns, method), ns.out, progress=not args.quiet)
         seed_text = f" (seed {seed})" if len(seeds) > 1 else ""
-        print(f"[demo] {method}{seed_text}: training on {' -> '.join(run.protocol.names)}"
+        say(f"[demo] {method}{seed_text}: training on {' -> '.join(run.protocol.names)}"
               + (f" (first stage: {method if base_model is None else 'the shared base model'})"
                  if shares_base else ""))
         run.run()
@@ -90,6 +90,6 @@ def run(args) -> int:
         print(f"[demo] one seed ({seeds[0]}): the table shows single runs, with no intervals and no "
               f"paired tests; `lifelongpr demo --seeds {seeds[0]} {seeds[0] + 1} {seeds[0] + 2}` adds two "
               "more seeds (this seed's runs are reused)")
-    print(f"[demo] report, heatmaps and plots in {out / 'report'}; runs in {out / 'runs'} "
+    say(f"[demo] report, heatmaps and plots in {out / 'report'}; runs in {out / 'runs'} "
           f"({time.perf_counter() - started:.0f} s)")
     return 0

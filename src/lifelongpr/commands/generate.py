@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import json
 
 HELP = "generate the synthetic lifelong benchmark (a domain or a protocol preset)"
@@ -18,7 +19,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--caster", default="auto", help="auto | embree | numpy")
     parser.add_argument("--preview", action="store_true",
                         help="also write PNG previews into OUT/preview/")
-    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    # the former name of --quiet, kept so that existing scripts run on
+    parser.add_argument("--no-progress", dest="quiet", action="store_true", help=argparse.SUPPRESS)
 
 
 def run(args) -> int:
@@ -35,7 +37,7 @@ def run(args) -> int:
         return 0
     if not args.out:
         raise ConfigError("--out: an output folder is required")
-    common = dict(caster=args.caster, preview=args.preview, progress=not args.no_progress)
+    common = dict(caster=args.caster, preview=args.preview, progress=not args.quiet)
     if args.domain:
         summary = synth.generate_domain(args.domain, args.out, args.scale, args.seed, **common)
     else:

@@ -54,6 +54,8 @@ def run(args: argparse.Namespace) -> int:
                       submaps=args.submaps, timestamp_unit=args.timestamp_unit,
                       validate_clouds=args.validate_clouds, overwrite=args.overwrite,
                       negatives=args.negatives)
+    if args.quiet:
+        return 0
     print(f"prepared {len(summary['runs'])} runs: {summary['training_tuples']} training tuples "
           f"({summary['training_dropped']} submaps without positives dropped"
           f"{'' if summary['negatives_written'] else '; negatives lists not stored'})")

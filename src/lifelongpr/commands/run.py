@@ -21,6 +21,7 @@ def run(args) -> int:
     runner = LifelongRun(cfg, args.out, progress=not args.quiet)
     announce_finished(runner, args.out)
     results = runner.run(resume=True if args.resume else None)
-    print((runner.out / "results.md").read_text())
+    if not args.quiet:
+        print((runner.out / "results.md").read_text())
     print(json.dumps({"metrics": results["metrics"], "out": str(runner.out)}))
     return 0

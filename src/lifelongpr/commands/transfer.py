@@ -38,7 +38,8 @@ def run(args) -> int:
         matrix.append([report[c]["recall@1"] for c in columns])
     summary = transfer_summary(rows, columns, matrix)
     summary["checkpoints"] = [str(c) for c in args.ckpt]
-    _print_table(summary)
+    if not args.quiet:
+        _print_table(summary)
     if args.out:
         write_json_atomic(Path(args.out), summary)
     print(json.dumps(summary))

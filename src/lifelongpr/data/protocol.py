@@ -165,12 +165,16 @@ def load_protocol(name_or_path: str | Path, data_root: str | Path | None = None)
     return Protocol(name=parsed.name, environments=environments, source=path, data_root=root)
 
 
-def check_protocol_data(protocol: Protocol, environments: list[str] | None = None) -> None:
-    """Fail early, naming the environment and the file, when a protocol's data is missing."""
+def check_protocol_data(protocol: Protocol, environments: list[str] | None = None,
+                        training: bool = True) -> None:
+    """Fail early, naming the environment and the file, when a protocol's data is missing.
+
+    ``training=False`` checks only the evaluation pickles (``eval`` and ``query`` need no training
+    pickle)."""
     for env in protocol.environments:
         if environments is not None and env.name not in environments:
             continue
-        missing = [p for p in [env.train] + [e.database for e in env.evaluation]
+        missing = [p for p in ([env.train] if training else []) + [e.database for e in env.evaluation]
                    + [e.query for e in env.evaluation if e.query is not None] if not p.is_file()]
         if missing:
             raise ConfigError(

@@ -9,6 +9,19 @@ import numpy as np
 from ..data.protocol import EnvironmentSpec
 
 
+def _plain(value):
+    """A result value as JSON-ready Python: lists of floats, counts kept integers, recalls floats."""
+    if isinstance(value, (list, np.ndarray)):
+        return [_plain(v) for v in value]
+    if isinstance(value, (bool, np.bool_)):
+        return bool(value)
+    if isinstance(value, (int, np.integer)):
+        return int(value)
+    if isinstance(value, (float, np.floating)):
+        return float(value)
+    return value
+
+
 def evaluate_environment(describe: Callable[[list[str], str], np.ndarray],
                          env: EnvironmentSpec, search: str = "torch") -> dict:
     """Recall of one environment: the mean over its evaluation sets.
@@ -36,9 +49,7 @@ def evaluate_environment(describe: Callable[[list[str], str], np.ndarray],
             result = singlesession_recall(embeddings, run.positions, run.timestamps,
                                           time_window=th.time_window, revisit_radius=th.revisit_radius,
                                           false_positive_radius=th.false_positive_radius)
-        per_set[spec.name] = {k: (list(map(float, v)) if isinstance(v, (list, np.ndarray)) else
-                                  (float(v) if isinstance(v, (int, float, np.floating)) else v))
-                              for k, v in result.items()}
+        per_set[spec.name] = {k: _plain(v) for k, v in result.items()}
     recall1 = float(np.mean([r["recall@1"] for r in per_set.values()]))
     one_percent = [r["recall@1%"] for r in per_set.values() if "recall@1%" in r]
     return {

@@ -30,6 +30,19 @@ from .trainer import Trainer, derive_seed
 
 log = logging.getLogger(__name__)
 
+
+def warn_without_negatives(env_name: str, source, tuples, negative_radius: float) -> int:
+    """Warn (naming the environment) about tuples whose non-negatives cover every other tuple:
+    they can never be the anchor of a triplet. Returns their count."""
+    n = len(tuples)
+    count = sum(1 for t in tuples if len(t.non_negatives) >= n)
+    if count:
+        log.warning("environment %s (%s): %d of %d training tuples have no negatives (every other "
+                    "submap is a non-negative; the protocol's negative radius is %g m)%s", env_name,
+                    source, count, n, negative_radius,
+                    ": no triplet can be formed" if count == n else "")
+    return count
+
 RESULTS_FILE = "results.json"
 CHECKPOINT_FILE = "checkpoint.pt"
 MODEL_FILE = "model.pt"
@@ -228,6 +241,8 @@ class LifelongRun:
             env = envs[index]
             if env.name not in tuples_by_env:
                 tuples_by_env[env.name] = load_training_tuples(env.train, root=env.root)
+                warn_without_negatives(env.name, env.train, tuples_by_env[env.name],
+                                       env.thresholds.negative)
             return tuples_by_env[env.name]
 
         def describe(paths, label):

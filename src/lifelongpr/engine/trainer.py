@@ -196,6 +196,12 @@ class Trainer:
             record = {"stage": ctx.stage, "env": ctx.env, "phase": phase.name, "epoch": epoch + 1,
                       "batches": count, "batch_size": expansion.batch_size,
                       "seconds": time.perf_counter() - started, **means}
+            if count and "num_triplets" in totals and totals["num_triplets"] == 0:
+                # the loss was 0 all epoch and nothing was learned; say so instead of training on
+                log.warning("environment %s, stage %d, %s epoch %d: no batch held a valid triplet "
+                            "(an anchor with a positive and a negative): every submap lies within the "
+                            "negative radius of the others, so nothing was learned this epoch",
+                            ctx.env, ctx.stage, phase.name, epoch + 1)
             if strategy.uses_batch_expansion() and "active_fraction" in means:
                 expansion.update(means["active_fraction"])
             self._log(record)
