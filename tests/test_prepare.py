@@ -26,7 +26,7 @@ def _write_runs(base, n_runs=3, n=30, seed=0, header="timestamp,northing,easting
             ts = 1_400_000_000_000_000 + r * 10_000_000 + k * 1_000_000  # microseconds, 1 s apart
             northing = 5.0 * k + rng.normal(0, 0.5)
             easting = rng.normal(0, 0.5)
-            write_bin(run / "pointcloud_20m" / f"{ts}.bin", rng.uniform(-1, 1, (16, 3)))
+            write_bin(run / "pointcloud_20m" / f"{ts}.bin", rng.uniform(-1, 1, (4096, 3)))
             lines.append(f"{ts},{northing:.3f},{easting:.3f}")
         (run / "pointcloud_locations_20m.csv").write_text("\n".join(lines) + "\n")
         runs.append(run)

@@ -1,4 +1,11 @@
-"""``lifelongpr prepare``: raw runs (submaps + CSV) -> training tuples and evaluation sets."""
+"""``lifelongpr prepare``: runs -> training tuples and evaluation sets in the benchmark format.
+
+Without ``--recipe`` each run already holds benchmark submaps (4096 normalised points) and a CSV
+``timestamp,northing,easting``; a run of raw or metric clouds is refused, naming the file and
+``--recipe``. With ``--recipe mulran|oxford|inhouse|wuhan`` each run holds raw scans (one per
+timestamp, in the sensor frame) and ``poses.csv``: the recipe builds the submaps into
+``OUT/<run>/`` as the release lays them out, then the pickles are written (docs/real-data.md).
+"""
 
 from __future__ import annotations
 
@@ -13,14 +20,31 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="run folders, each a CSV (timestamp,northing,easting) + a folder of submaps")
     source.add_argument("--runs-root", metavar="DIR", help="a folder whose sub-folders are the runs")
     parser.add_argument("--out", required=True, metavar="DIR", help="folder the pickles are written to")
-    parser.add_argument("--pos", type=float, default=10.0, help="positive radius in metres (default 10)")
-    parser.add_argument("--neg", type=float, default=50.0,
-                        help="non-negative radius in metres (default 50)")
+    parser.add_argument("--recipe", default=None, metavar="NAME",
+                        help="build submaps from raw scans + poses.csv with a dataset's recipe: "
+                             "mulran | oxford | inhouse | wuhan")
+    parser.add_argument("--spacing", type=float, default=None,
+                        help="with --recipe: metres of travel between submaps (default: the recipe's)")
+    parser.add_argument("--scan-frame", choices=("sensor", "world"), default="sensor",
+                        help="with --recipe: scans in the sensor frame (default) or already "
+                             "georeferenced in easting, northing, up")
+    parser.add_argument("--bin-format", choices=("auto", "kitti", "benchmark"), default="auto",
+                        help="with --recipe: raw .bin scans are KITTI float32 x4 or benchmark float64 x3")
+    parser.add_argument("--seed", type=int, default=0, help="with --recipe: seed of the recipe's sampling")
+    parser.add_argument("--name", default=None,
+                        help="name the pickles as InCloud's scripts do: NAME_train_queries.pickle and "
+                             "NAME_evaluation_{database,query}.pickle (single-session: NAME_train.pickle, "
+                             "RUN_evaluation_database.pickle)")
+    parser.add_argument("--pos", type=float, default=None,
+                        help="positive radius in metres (default: the recipe's, else 10)")
+    parser.add_argument("--neg", type=float, default=None,
+                        help="non-negative radius in metres (default: the recipe's, else 50)")
     parser.add_argument("--true-neighbour", type=float, default=25.0,
                         help="true-neighbour radius of multi-session evaluation in metres (default 25)")
     parser.add_argument("--test-region", action="append", default=[], metavar="N,E,HALF_WIDTH",
                         help="test rectangle +-HALF_WIDTH m around (northing N, easting E); repeatable")
-    parser.add_argument("--mode", choices=("multi-session", "single-session"), default="multi-session")
+    parser.add_argument("--mode", choices=("multi-session", "single-session"), default=None,
+                        help="evaluation protocol (default: the recipe's, else multi-session)")
     parser.add_argument("--eval-runs", nargs="+", metavar="NAME",
                         help="run folder names used for evaluation (multi-session default: all; "
                              "single-session: required, the other runs train)")
@@ -48,14 +72,26 @@ def run(args: argparse.Namespace) -> int:
 
     runs = args.runs if args.runs else list_runs(args.runs_root)
     regions = [parse_test_region(text) for text in args.test_region]
-    summary = prepare(runs, args.out, pos=args.pos, neg=args.neg, true_neighbour=args.true_neighbour,
-                      test_regions=regions, mode=args.mode, eval_runs=args.eval_runs,
-                      database_scope=args.database_scope, root=args.root, csv_name=args.csv_name,
-                      submaps=args.submaps, timestamp_unit=args.timestamp_unit,
-                      validate_clouds=args.validate_clouds, overwrite=args.overwrite,
-                      negatives=args.negatives)
+    options = dict(true_neighbour=args.true_neighbour, test_regions=regions, eval_runs=args.eval_runs,
+                   database_scope=args.database_scope, root=args.root, timestamp_unit=args.timestamp_unit,
+                   validate_clouds=args.validate_clouds, overwrite=args.overwrite,
+                   negatives=args.negatives, name=args.name)
+    if args.recipe:
+        from ..data.raw import prepare_with_recipe
+
+        summary = prepare_with_recipe(runs, args.out, args.recipe, seed=args.seed, spacing=args.spacing,
+                                      bin_format=args.bin_format, scan_frame=args.scan_frame,
+                                      scans=args.submaps, pos=args.pos, neg=args.neg, mode=args.mode,
+                                      **options)
+    else:
+        summary = prepare(runs, args.out, pos=10.0 if args.pos is None else args.pos,
+                          neg=50.0 if args.neg is None else args.neg, mode=args.mode or "multi-session",
+                          csv_name=args.csv_name, submaps=args.submaps, **options)
     if args.quiet:
         return 0
+    for built in summary.get("built", []):
+        print(f"built {built['submaps']} {args.recipe} submaps from {built['scans']} scans of "
+              f"{built['run']} into {built['folder']}")
     print(f"prepared {len(summary['runs'])} runs: {summary['training_tuples']} training tuples "
           f"({summary['training_dropped']} submaps without positives dropped"
           f"{'' if summary['negatives_written'] else '; negatives lists not stored'})")

@@ -35,7 +35,7 @@ import numpy as np
 from ..errors import DataError
 from .benchmark import (EvaluationRun, EvaluationSets, TrainingTuple, write_evaluation_sets,
                         write_training_tuples)
-from .clouds import SUPPORTED_EXTENSIONS, PathLike, read_cloud
+from .clouds import SUPPORTED_EXTENSIONS, PathLike, read_submap
 
 CSV_HEADER = ("timestamp", "northing", "easting")
 TRAINING_PICKLE = "training_queries.pickle"
@@ -325,7 +325,7 @@ def prepare(runs: Sequence[PathLike], out: PathLike, pos: float = 10.0, neg: flo
             database_scope: str = "test-region", root: Optional[PathLike] = None,
             csv_name: Optional[str] = None, submaps: Optional[str] = None,
             timestamp_unit: str = "auto", validate_clouds: bool = False,
-            overwrite: bool = False, negatives: str = "auto") -> dict:
+            overwrite: bool = False, negatives: str = "auto", name: Optional[str] = None) -> dict:
     """Build and write the benchmark pickles for raw ``runs`` into ``out``; returns a summary dict.
 
     Paths inside the pickles are relative to ``root`` (default ``out``) when every run lies inside
@@ -333,6 +333,10 @@ def prepare(runs: Sequence[PathLike], out: PathLike, pos: float = 10.0, neg: flo
     Existing output pickles are refused unless ``overwrite``. ``negatives``: store the PointNetVLAD
     ``negatives`` lists (n^2 integers in all) ``"always"``, ``"never"`` or ``"auto"`` (only up to
     :data:`NEGATIVES_AUTO_LIMIT` tuples; our reader needs only ``non_negatives``).
+    ``name``: name the pickles as InCloud's scripts do (:func:`pickle_names`).
+
+    Without ``validate_clouds`` the first submap of every run is still read: a folder of raw or
+    metric clouds is refused there (naming the file and ``--recipe``), before anything is written.
     """
     if negatives not in ("auto", "always", "never"):
         raise DataError(f"--negatives {negatives!r}: expected auto, always or never")
@@ -356,10 +360,10 @@ def prepare(runs: Sequence[PathLike], out: PathLike, pos: float = 10.0, neg: flo
         raise DataError("single-session mode needs --eval-runs (the runs evaluated, e.g. DCC_02 DCC_03)")
     else:
         eval_names = names
-    if validate_clouds:
-        for r in raw:
-            for p in r.paths:
-                read_cloud(p)
+    for r in raw:
+        for p in (r.paths if validate_clouds else r.paths[:1]):
+            read_submap(p)
+    names_of = pickle_names(name)
 
     out_dir.mkdir(parents=True, exist_ok=True)
     root_dir = Path(root) if root is not None else out_dir
@@ -396,8 +400,8 @@ def prepare(runs: Sequence[PathLike], out: PathLike, pos: float = 10.0, neg: flo
         if not test_regions:
             raise DataError("multi-session mode needs at least one --test-region (the evaluation queries)")
         db_runs, q_runs = [], []
-        for name in eval_names:
-            r = by_name[name]
+        for run_name in eval_names:
+            r = by_name[run_name]
             inside = in_test_regions(r.positions, test_regions)
             db_mask = inside if database_scope == "test-region" else np.ones(len(r.paths), dtype=bool)
             paths = np.asarray(_abs(r.paths), dtype=object)
@@ -408,21 +412,22 @@ def prepare(runs: Sequence[PathLike], out: PathLike, pos: float = 10.0, neg: flo
         if sum(len(q) for q in q_runs) == 0:
             raise DataError("prepare: no evaluation submap lies inside the test regions")
         sets = build_evaluation_sets(db_runs, q_runs, true_neighbour_radius=true_neighbour)
-        eval_sets.append((sets, out_dir / EVALUATION_DATABASE_PICKLE, out_dir / EVALUATION_QUERY_PICKLE))
+        eval_sets.append((sets, out_dir / names_of["database"], out_dir / names_of["query"]))
     else:
-        for name in eval_names:
-            r = by_name[name]
+        for run_name in eval_names:
+            r = by_name[run_name]
             run = EvaluationRun(paths=_abs(r.paths), positions=r.positions,
                                 timestamps=timestamps_to_seconds(r.timestamps, timestamp_unit))
-            eval_sets.append((build_single_session_set(run), out_dir / f"evaluation_{name}.pickle", None))
-    targets = [out_dir / TRAINING_PICKLE] + [p for _, db, q in eval_sets for p in (db, q) if p is not None]
+            eval_sets.append((build_single_session_set(run), out_dir / names_of["single"].format(run=run_name), None))
+    training_pickle = out_dir / (names_of["train_single"] if mode == "single-session" else names_of["train"])
+    targets = [training_pickle] + [p for _, db, q in eval_sets for p in (db, q) if p is not None]
     if not overwrite:
         existing = [str(t) for t in targets if t.exists()]
         if existing:
             raise DataError(f"{existing[0]}: already exists; pass --overwrite to replace "
                             f"({len(existing)} output file(s) exist)")
     include_negatives = negatives == "always" or (negatives == "auto" and len(tuples) <= NEGATIVES_AUTO_LIMIT)
-    write_training_tuples(out_dir / TRAINING_PICKLE, tuples, root=write_root,
+    write_training_tuples(training_pickle, tuples, root=write_root,
                           include_negatives=include_negatives)
     for sets, db, q in eval_sets:
         write_evaluation_sets(sets, db, q, root=write_root)
@@ -441,6 +446,26 @@ def prepare(runs: Sequence[PathLike], out: PathLike, pos: float = 10.0, neg: flo
     }
 
 
+def pickle_names(name: Optional[str] = None) -> dict[str, str]:
+    """File names of the pickles ``prepare`` writes.
+
+    Without ``name``: ``training_queries.pickle``, ``evaluation_{database,query}.pickle`` and
+    ``evaluation_<run>.pickle`` per single-session run (the synthetic benchmark's names). With it,
+    the names InCloud's ``generating_queries`` scripts write: ``<name>_train_queries.pickle`` and
+    ``<name>_evaluation_{database,query}.pickle`` (Oxford, In-house), ``<name>_train.pickle`` and
+    ``<run>_evaluation_database.pickle`` (MulRan).
+    """
+    if name is None:
+        return {"train": TRAINING_PICKLE, "train_single": TRAINING_PICKLE,
+                "database": EVALUATION_DATABASE_PICKLE, "query": EVALUATION_QUERY_PICKLE,
+                "single": "evaluation_{run}.pickle"}
+    if not name or any(c in name for c in "/\\") or name.startswith("."):
+        raise DataError(f"--name {name!r}: expected a plain file-name prefix such as Oxford or DCC")
+    return {"train": f"{name}_train_queries.pickle", "train_single": f"{name}_train.pickle",
+            "database": f"{name}_evaluation_database.pickle", "query": f"{name}_evaluation_query.pickle",
+            "single": "{run}_evaluation_database.pickle"}
+
+
 def list_runs(runs_root: PathLike) -> list[Path]:
     """Run folders under ``runs_root``: its sub-folders holding a CSV, sorted by name."""
     base = Path(runs_root)
@@ -456,4 +481,4 @@ def list_runs(runs_root: PathLike) -> list[Path]:
 __all__ = ["TestRegion", "parse_test_region", "in_test_regions", "neighbours_within",
            "build_training_tuples", "build_evaluation_sets", "build_single_session_set", "RawRun",
            "read_run_csv", "discover_run", "timestamps_to_seconds", "prepare", "list_runs",
-           "CSV_HEADER", "NEGATIVES_AUTO_LIMIT", "TRAINING_PICKLE", "EVALUATION_DATABASE_PICKLE", "EVALUATION_QUERY_PICKLE"]
+           "CSV_HEADER", "NEGATIVES_AUTO_LIMIT", "pickle_names", "TRAINING_PICKLE", "EVALUATION_DATABASE_PICKLE", "EVALUATION_QUERY_PICKLE"]

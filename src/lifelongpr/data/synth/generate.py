@@ -225,11 +225,9 @@ def render_submap(spec: DomainSpec, run: RunPlan, k: int, caster, seed: int):
         refl = REFLECTANCE[labels[keep]] * np.exp(-ranges[keep] / 120.0)
         refl = np.clip(refl + rng.normal(0, 0.03, len(refl)), 0, 1)
         pts = np.column_stack([pts, refl])
-    cloud, _ = recipes.voxel_downsample_exact(pts, POINTS, rng, start_voxel=spec.start_voxel)
     heading = float(run.path.heading(np.array([run.s[k]]))[0]) + run.yaw_bias
-    cloud[:, :3] -= centre
-    cloud = recipes.to_frame(cloud, spec.frame, heading)
-    cloud = recipes.normalise(cloud, spec.normalisation)
+    cloud = recipes.finish_submap(pts, rng, POINTS, spec.start_voxel, centre, spec.frame, heading,
+                                  spec.normalisation)
     return cloud, stats
 
 

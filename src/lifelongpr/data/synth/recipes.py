@@ -1,11 +1,15 @@
 """Submap recipes as the real datasets build them: crop, remove the ground, downsample, normalise.
 
 Pure functions (numpy in, numpy out); every random choice takes a ``numpy.random.Generator``.
+The one home of these steps: the synthetic generator (:mod:`.generate`) and ``lifelongpr prepare
+--recipe`` (:mod:`lifelongpr.data.raw`, real scans) both build their submaps with them.
+:data:`RECIPES` holds the real datasets' constants.
 """
 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -188,3 +192,143 @@ def normalise(points: np.ndarray, convention: str, centre: np.ndarray | None = N
     else:
         xyz /= 1000.0
     return out
+
+
+# ----------------------------------------------------------------------------------------------
+# the datasets' recipes as data, and the steps the generator and `prepare --recipe` share
+
+
+@dataclass(frozen=True)
+class SubmapRecipe:
+    """How a dataset turns scans into benchmark submaps (REFERENCE.md section 1, "Submap recipes").
+
+    ``window``: metres of travel accumulated into one submap (0: one scan). ``frame``: the axes the
+    submaps are stored in (``sensor``: a single scan as recorded; ``enu`` / ``ned``: scans
+    registered into the gravity-aligned map frame by their poses). ``spacing``: metres of travel
+    between submaps (0: every scan). ``submap_folder`` / ``csv_name``: the names the public release
+    uses for a run's submaps and its location CSV.
+    """
+
+    name: str
+    description: str
+    window: float
+    crop: float
+    min_range: float
+    max_range: float
+    ground_threshold: float
+    start_voxel: float
+    normalisation: str
+    frame: str
+    spacing: float
+    extension: str
+    columns: int
+    submap_folder: str
+    csv_name: str
+    positive: float
+    negative: float
+    mode: str
+
+
+RECIPES: dict[str, SubmapRecipe] = {
+    # one Ouster OS1-64 scan, 0.1-80 m, ground plane (0.2 m) removed, cropped to 25 m, voxel grown
+    # from 0.3 m until <= 4096 points, padded; centred and divided by 1000 (the public script's
+    # units); x, y, z, reflectance in the sensor frame. The paper is silent on the spacing: every
+    # scan, as the public pickles of DCC / Riverside hold.
+    "mulran": SubmapRecipe(
+        "mulran", "MulRan (one scan, 25 m crop, ground removed, /1000)", window=0.0, crop=25.0,
+        min_range=0.1, max_range=80.0, ground_threshold=0.2, start_voxel=0.3, normalisation="mulran",
+        frame="sensor", spacing=0.0, extension=".npy", columns=4, submap_folder="Ouster",
+        csv_name="pd_northing_easting.csv", positive=10.0, negative=20.0, mode="single-session"),
+    # 20 m of scans accumulated along the trajectory in the map frame (the INS's north-east-down
+    # axes), ground plane (0.5 m) removed, voxel-downsampled to 4096, centroid at 0 and mean
+    # distance 0.5; a submap every 10 m (the training sets' 10 m overlap; the paper's test sets
+    # use 20 m: pass --spacing 20)
+    "oxford": SubmapRecipe(
+        "oxford", "Oxford RobotCar (20 m accumulated, ground removed, PointNetVLAD normalisation)",
+        window=20.0, crop=25.0, min_range=0.1, max_range=120.0, ground_threshold=0.5,
+        start_voxel=0.1, normalisation="pnv", frame="ned", spacing=10.0, extension=".bin", columns=3,
+        submap_folder="pointcloud_20m", csv_name="pointcloud_locations_20m.csv", positive=10.0,
+        negative=50.0, mode="multi-session"),
+    # Velodyne HDL-64E scans, 25 m submaps; the release does not document its steps beyond that,
+    # so the generator's In-house-like choices stand: one scan turned into the map axes (east,
+    # north, up), ground removed (0.25 m), 4096 points scaled into [-1, 1]
+    "inhouse": SubmapRecipe(
+        "inhouse", "In-house (one HDL-64E scan, 25 m, ground removed, scaled into [-1, 1])",
+        window=0.0, crop=25.0, min_range=0.1, max_range=120.0, ground_threshold=0.25,
+        start_voxel=0.15, normalisation="box", frame="enu", spacing=10.0, extension=".bin",
+        columns=3, submap_folder="pointcloud_25m_25", csv_name="pointcloud_centroids_25.csv",
+        positive=10.0, negative=50.0, mode="multi-session"),
+    # Livox scans accumulated over 25 m of travel into 30 m submaps every 2 m, unit ball
+    "wuhan": SubmapRecipe(
+        "wuhan", "Wuhan Hankou / Campus (Livox, 30 m submaps every 2 m, unit ball)", window=25.0,
+        crop=30.0, min_range=0.1, max_range=200.0, ground_threshold=0.2, start_voxel=0.15,
+        normalisation="unit_ball", frame="enu", spacing=2.0, extension=".npy", columns=3,
+        submap_folder="pointcloud_30m", csv_name="pointcloud_locations_30m.csv", positive=15.0,
+        negative=60.0, mode="multi-session"),
+}
+
+
+def get_recipe(name: str) -> SubmapRecipe:
+    if name not in RECIPES:
+        raise ConfigError(f"--recipe {name!r}: unknown recipe; valid: {', '.join(RECIPES)}")
+    return RECIPES[name]
+
+
+def finish_submap(points: np.ndarray, rng: np.random.Generator, n_points: int, start_voxel: float,
+                  centre: np.ndarray, frame: str, heading: float, normalisation: str) -> np.ndarray:
+    """The recipe's last steps, shared by the generator and ``prepare --recipe``: voxel-downsample
+    to exactly ``n_points``, subtract ``centre``, express in ``frame``, normalise."""
+    cloud, _ = voxel_downsample_exact(points, n_points, rng, start_voxel=start_voxel)
+    cloud[:, :3] -= centre
+    cloud = to_frame(cloud, frame, heading)
+    return normalise(cloud, normalisation)
+
+
+def cumulative_distance(positions: np.ndarray) -> np.ndarray:
+    """Metres travelled along (n, 2) positions, 0 at the first."""
+    pos = np.asarray(positions, dtype=np.float64).reshape(-1, 2)
+    if len(pos) == 0:
+        return np.zeros(0)
+    steps = np.linalg.norm(np.diff(pos, axis=0), axis=1)
+    return np.concatenate([[0.0], np.cumsum(steps)])
+
+
+def select_references(distance: np.ndarray, spacing: float) -> np.ndarray:
+    """Indices of the scans that start a submap: the first, then the first at least ``spacing``
+    metres of travel after the previous one (``spacing`` 0: every scan)."""
+    d = np.asarray(distance, dtype=np.float64)
+    if spacing <= 0:
+        return np.arange(len(d), dtype=np.int64)
+    chosen, last = [], -np.inf
+    for i, value in enumerate(d):
+        if value - last >= spacing:
+            chosen.append(i)
+            last = value
+    return np.asarray(chosen, dtype=np.int64)
+
+
+def heading_rotation(heading: float) -> np.ndarray:
+    """3x3 rotation of a sensor (forward, left, up) at ``heading`` (radians from east, counter-
+    clockwise) into east, north, up."""
+    c, s = math.cos(heading), math.sin(heading)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def register_scans(scans: list, rotations: list, offsets: list) -> np.ndarray:
+    """Scans (sensor-frame (n_i, C) float64) moved into one map frame: ``R_i p + t_i`` per scan,
+    where ``t_i`` is the scan's position relative to the submap centre (small numbers: the centring
+    is done in float64 before the points are touched). Extra columns are carried."""
+    parts = []
+    for points, rotation, offset in zip(scans, rotations, offsets):
+        moved = np.array(points, dtype=np.float64, copy=True)
+        moved[:, :3] = points[:, :3] @ np.asarray(rotation, dtype=np.float64).T + np.asarray(offset)
+        parts.append(moved)
+    if not parts:
+        return np.zeros((0, 3))
+    return np.concatenate(parts, axis=0)
+
+
+def range_mask(points: np.ndarray, min_range: float, max_range: float) -> np.ndarray:
+    """Points of a sensor-frame scan between ``min_range`` and ``max_range`` metres of the sensor."""
+    r = np.linalg.norm(points[:, :3], axis=1)
+    return (r >= min_range) & (r <= max_range)
