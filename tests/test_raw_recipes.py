@@ -269,7 +269,7 @@ def test_real_georeferenced_las_through_a_recipe(las_tile, tmp_path):
         runs.append(run)
     prepare_with_recipe(runs, tmp_path / "out", "wuhan", scan_frame="world", spacing=0.0,
                         mode="single-session", eval_runs=["tile_02"])
-    clouds = sorted((tmp_path / "out" / "tile_01" / "pointcloud_30m").glob("*.npy"))
+    clouds = sorted((tmp_path / "out" / "tile_01" / "pointcloud_30m_2m_clean").glob("*.npy"))
     assert len(clouds) == 2
     cloud = read_submap(clouds[0])
     assert np.linalg.norm(cloud, axis=1).max() == pytest.approx(1.0, abs=1e-6)  # unit ball

@@ -33,6 +33,7 @@ COMMANDS = {
     "metrics": "mR@1, mIR@1 and F of a recall matrix (JSON file or results.json)",
     "export": "export a trained PointNetVLAD / PatchAugNet model to ONNX or torch.export",
     "query": "describe a cloud with a trained model and find its nearest places in a map",
+    "import-weights": "map a released MinkLoc3D / InCloud / LifelongPR / PointNetVLAD state_dict onto our model",
     "validation-split": "hold out a validation split of every environment's training runs, as a protocol",
 }
 

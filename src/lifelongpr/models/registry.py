@@ -62,15 +62,26 @@ def _check_kwargs(name: str, cls: type, cfg: dict) -> None:
                               f"{', '.join(valid) or '(none)'}")
 
 
-def create_model(name: str, seed: int | None = None, **cfg) -> Backbone:
-    """Build the backbone registered as ``name`` with keyword configuration ``cfg``."""
+def create_model(name: str, seed: int | None = None, weights=None, **cfg) -> Backbone:
+    """Build the backbone registered as ``name`` with keyword configuration ``cfg``.
+
+    ``weights``: a released weight file of the public code (MinkLoc3D / InCloud / LifelongPR for
+    ``minkloc3d``, the PointNetVLAD PyTorch port for ``pointnetvlad``; see
+    :mod:`lifelongpr.models.public_weights`), a ``model.pt`` of ours, or a state_dict.
+    """
     cls = model_class(name)
     _check_kwargs(name, cls, cfg)
     if seed is None:
-        return cls(**cfg)
-    with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(int(seed))
-        return cls(**cfg)
+        model = cls(**cfg)
+    else:
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(int(seed))
+            model = cls(**cfg)
+    if weights is not None:
+        from .public_weights import load_weights_into
+
+        load_weights_into(model, weights)
+    return model
 
 
 def _registered_class(name: str) -> type | None:

@@ -5,9 +5,10 @@
 #   pickles/{Oxford,Wuhan,In-house}/                    the pickles (docs/real-data.md lists which
 #                                                       script writes which file)
 # Oxford and In-house use the names InCloud's generating_queries/ scripts write (as seq1.yaml).
-# No public script writes the Wuhan pickles: the names below are the ones `lifelongpr prepare
-# --out pickles/Wuhan --name hankou` writes (<name>_train_queries.pickle,
-# <name>_evaluation_{database,query}.pickle); rename them here if yours differ.
+# The Wuhan names are the ones LifelongPR's generating_queries/Wuhan/generate_{train,test}.py write
+# for its environments wh_hankou_origin and whu_campus_origin (<env>_train_queries.pickle,
+# <env>_evaluation_{database,query}.pickle); `lifelongpr prepare --recipe wuhan --name
+# wh_hankou_origin` writes the same names.
 name: seq2
 description: Oxford RobotCar -> Wuhan Hankou -> Wuhan Campus -> In-house
 environments:
@@ -22,21 +23,21 @@ environments:
     thresholds: {positive: 10, negative: 50, true_neighbour: 25}
   - name: hankou
     root: Wuhan
-    train: pickles/Wuhan/hankou_train_queries.pickle
+    train: pickles/Wuhan/wh_hankou_origin_train_queries.pickle
     evaluation:
       - name: hankou
         mode: multi-session
-        database: pickles/Wuhan/hankou_evaluation_database.pickle
-        query: pickles/Wuhan/hankou_evaluation_query.pickle
+        database: pickles/Wuhan/wh_hankou_origin_evaluation_database.pickle
+        query: pickles/Wuhan/wh_hankou_origin_evaluation_query.pickle
     thresholds: {positive: 15, negative: 60, true_neighbour: 25}
   - name: campus
     root: Wuhan
-    train: pickles/Wuhan/campus_train_queries.pickle
+    train: pickles/Wuhan/whu_campus_origin_train_queries.pickle
     evaluation:
       - name: campus
         mode: multi-session
-        database: pickles/Wuhan/campus_evaluation_database.pickle
-        query: pickles/Wuhan/campus_evaluation_query.pickle
+        database: pickles/Wuhan/whu_campus_origin_evaluation_database.pickle
+        query: pickles/Wuhan/whu_campus_origin_evaluation_query.pickle
     thresholds: {positive: 15, negative: 60, true_neighbour: 25}
   - name: inhouse
     root: benchmark_datasets

@@ -258,12 +258,14 @@ RECIPES: dict[str, SubmapRecipe] = {
         start_voxel=0.15, normalisation="box", frame="enu", spacing=10.0, extension=".bin",
         columns=3, submap_folder="pointcloud_25m_25", csv_name="pointcloud_centroids_25.csv",
         positive=10.0, negative=50.0, mode="multi-session"),
-    # Livox scans accumulated over 25 m of travel into 30 m submaps every 2 m, unit ball
+    # Livox scans accumulated over 25 m of travel into 30 m submaps every 2 m, unit ball; stored
+    # under the names of LifelongPR's Wuhan scripts (pointcloud_30m_2m_clean). The window length
+    # is not published: the generator's vehicle setting (25 m) stands.
     "wuhan": SubmapRecipe(
         "wuhan", "Wuhan Hankou / Campus (Livox, 30 m submaps every 2 m, unit ball)", window=25.0,
         crop=30.0, min_range=0.1, max_range=200.0, ground_threshold=0.2, start_voxel=0.15,
         normalisation="unit_ball", frame="enu", spacing=2.0, extension=".npy", columns=3,
-        submap_folder="pointcloud_30m", csv_name="pointcloud_locations_30m.csv", positive=15.0,
+        submap_folder="pointcloud_30m_2m_clean", csv_name="pointcloud_30m_2m_clean.csv", positive=15.0,
         negative=60.0, mode="multi-session"),
 }
 
