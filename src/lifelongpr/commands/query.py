@@ -44,7 +44,8 @@ def run(args) -> int:
     if args.map.endswith(".npz"):
         recognizer.index = PlaceIndex.load(args.map)
     else:
-        recognizer.build_map_from_pickle(args.map, root=args.root, run=args.run)
+        recognizer.build_map_from_pickle(args.map, root=args.root, run=args.run,
+                                         progress=None if args.quiet else "map")
     if args.save_index:
         recognizer.index.save(args.save_index)
     for name, cloud in clouds:

@@ -49,7 +49,7 @@ class PlaceRecognizer:
         return self.index
 
     def build_map_from_pickle(self, database_pickle: str | Path, root: str | Path | None = None,
-                              run: int | None = None) -> PlaceIndex:
+                              run: int | None = None, progress: str | None = "map") -> PlaceIndex:
         """A map from an evaluation database pickle: every run, or only ``run``."""
         from ..data.benchmark import load_database_runs
         from ..errors import DataError
@@ -61,7 +61,7 @@ class PlaceRecognizer:
             runs = [runs[run]]
         paths = [p for r in runs for p in r.paths]
         positions = np.concatenate([r.positions for r in runs], axis=0)
-        return self.build_map(paths, positions)
+        return self.build_map(paths, positions, progress)
 
     def recognise(self, cloud, k: int = 5) -> list[dict]:
         """The ``k`` nearest places of one cloud (an array or a path).
