@@ -164,6 +164,10 @@ def test_recipe_bad_input(world, tmp_path, capsys):
     err = capsys.readouterr().err
     assert str(poses) in err and "line 3 field 'heading'" in err
     assert not out.exists() or not any(out.iterdir())  # nothing written on refusal
+    # the built runs may never replace the raw ones
+    assert main(["prepare", "--recipe", "inhouse", "--runs", str(run), "--out", str(run.parent),
+                 "--test-region", "0,0,10", "--overwrite"]) == 2
+    assert "would overlap the raw run" in capsys.readouterr().err and (run / "poses.csv").is_file()
     # a recipe run whose pickles cannot be written removes the submaps it built
     good = _write_raw_run(tmp_path / "raw" / "run2", world, [0.0, 3.0, 6.0])
     assert main(["prepare", "--recipe", "inhouse", "--runs", str(good), "--out", str(out), "--spacing", "3",

@@ -221,6 +221,11 @@ def build_recipe_runs(runs: Sequence[PathLike], out: PathLike, recipe_name: str,
     names = [Path(r).name for r in runs]
     if len(set(names)) != len(names):
         raise DataError(f"prepare: run folder names must be unique, got {names}")
+    for run, name in zip(runs, names):
+        target, source = (out_dir / name).resolve(), Path(run).resolve()
+        if target == source or target in source.parents or source in target.parents:
+            raise DataError(f"{run}: the built run {out_dir / name} would overlap the raw run; choose an "
+                            f"--out outside the raw runs")
     existing = [out_dir / name for name in names if (out_dir / name).exists()]
     if existing and not overwrite:
         raise DataError(f"{existing[0]}: already exists; pass --overwrite to replace the built submaps")
