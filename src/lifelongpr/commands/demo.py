@@ -39,7 +39,6 @@ def run(args) -> int:
     from ..evaluation.report import write_report
     from ._common import assemble_config
 
-    say = (lambda *_: None) if args.quiet else print  # status lines; the table is the result
     settings = read_yaml(resolve_config_file(args.config or "demo", "experiments"))
     out = Path(args.out)
     started = time.perf_counter()
@@ -50,7 +49,7 @@ def run(args) -> int:
     seeds = list(dict.fromkeys(args.seeds)) if args.seeds else [data_seed]
     if len(seeds) != len(args.seeds or seeds):
         raise ConfigError(f"--seeds: a seed is given twice ({' '.join(map(str, args.seeds))})")
-    say(f"[demo] generating {settings['protocol']} ({settings['scale']} scale) in {data_dir}")
+    print(f"[demo] generating {settings['protocol']} ({settings['scale']} scale) in {data_dir}")
     summary = generate_protocol(settings["protocol"], data_dir, scale=settings["scale"],
                                 seed=data_seed, progress=not args.quiet)
     protocol_path = summary["path"]
@@ -77,7 +76,7 @@ def run(args) -> int:
             ns.overrides.append(f"base_model={base_model}")
         run = LifelongRun(assemble_config(ns, method), ns.out, progress=not args.quiet)
         seed_text = f" (seed {seed})" if len(seeds) > 1 else ""
-        say(f"[demo] {method}{seed_text}: training on {' -> '.join(run.protocol.names)}"
+        print(f"[demo] {method}{seed_text}: training on {' -> '.join(run.protocol.names)}"
               + (f" (first stage: {method if base_model is None else 'the shared base model'})"
                  if shares_base else ""))
         run.run()
@@ -90,6 +89,6 @@ def run(args) -> int:
         print(f"[demo] one seed ({seeds[0]}): the table shows single runs, with no intervals and no "
               f"paired tests; `lifelongpr demo --seeds {seeds[0]} {seeds[0] + 1} {seeds[0] + 2}` adds two "
               "more seeds (this seed's runs are reused)")
-    say(f"[demo] report, heatmaps and plots in {out / 'report'}; runs in {out / 'runs'} "
+    print(f"[demo] report, heatmaps and plots in {out / 'report'}; runs in {out / 'runs'} "
           f"({time.perf_counter() - started:.0f} s)")
     return 0
