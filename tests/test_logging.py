@@ -42,7 +42,9 @@ def _train_one_epoch(protocol, out) -> list[str]:
 
 def test_quiet_keeps_warnings_only_and_verbose_names_the_logger(tiny_two_env, tmp_path, capsys):
     assert main(_train_one_epoch(tiny_two_env, tmp_path / "quiet") + ["--quiet"]) == 0
-    assert capsys.readouterr().err == ""
+    # only warnings: this tiny environment has no negatives, and the trainer says so (issue 15)
+    err = capsys.readouterr().err.splitlines()
+    assert all("no negatives" in line or "no batch held a valid triplet" in line for line in err), err
     assert main(["-v"] + _train_one_epoch(tiny_two_env, tmp_path / "verbose")) == 0
     assert "INFO lifelongpr.engine.trainer: stage 1 oxford train epoch 1/1" in capsys.readouterr().err
     assert logging.getLogger("lifelongpr").level == logging.DEBUG
