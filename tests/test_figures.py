@@ -41,7 +41,7 @@ def test_query_plot_marks_true_neighbours(finished_run, tiny_synth, tmp_path, ca
     assert main(["query", "--ckpt", str(finished_run / "model.pt"), "--map",
                  str(root / "evaluation_database.pickle"), "--root", str(root), "--run", "0",
                  "--cloud", str(root / entry["query"]), "--position", str(entry["northing"]),
-                 str(entry["easting"]), "-k", "3", "--plot", str(picture), "--device", "cpu"]) == 0
+                 str(entry["easting"]), "-k", "3", "--plot", str(picture), "--device", "cpu", "--json"]) == 0
     answer = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert answer["plot"] == str(picture) and picture.stat().st_size > 1000
     assert len(answer["places"]) == 3

@@ -27,7 +27,8 @@ COMMANDS = {
     "cross-domain": "domain shift on shared places: one synthetic world scanned with each domain's sensor and recipe",
     "metrics": "mR@1, mIR@1 and F of a recall matrix (JSON file or results.json)",
     "export": "export a trained PointNetVLAD / PatchAugNet model to ONNX or torch.export",
-    "query": "describe a cloud with a trained model and find its nearest places in a map",
+    "query": "describe clouds with a trained model and find their nearest places in a map index",
+    "index": "build (or grow) a map's place index once, for lifelongpr query --index",
     "validation-split": "hold out a validation split of every environment's training runs, as a protocol",
 }
 

@@ -1,4 +1,9 @@
-"""``lifelongpr query``: recognise the place of a cloud with a trained model and a map."""
+"""``lifelongpr query``: recognise the place of clouds with a trained model and a map.
+
+The map is a place index built once by ``lifelongpr index build`` (``--index``; its model is the
+checkpoint it records unless ``--ckpt`` names it), or an evaluation database pickle described on
+the spot (``--ckpt C --map DB.pickle``).
+"""
 
 from __future__ import annotations
 
@@ -9,14 +14,20 @@ from ._common import add_device_argument
 
 
 def add_arguments(parser) -> None:
-    parser.add_argument("--ckpt", required=True, help="a run's model.pt")
-    parser.add_argument("--map", required=True,
-                        help="an evaluation database pickle, or a place index (.npz) saved with --save-index")
+    parser.add_argument("--index", default=None, help="a place index written by `lifelongpr index build`")
+    parser.add_argument("--ckpt", default=None,
+                        help="a run's model.pt (default with --index: the checkpoint the index records)")
+    parser.add_argument("--map", default=None,
+                        help="an evaluation database pickle to describe now (instead of --index)")
     parser.add_argument("--root", default=None, help="folder the map pickle's submap paths are relative to")
     parser.add_argument("--run", type=int, default=None, help="use only this run of the database pickle")
-    parser.add_argument("--save-index", default=None, help="write the map's descriptors to this .npz")
-    parser.add_argument("--cloud", action="append", default=[], help="cloud file to recognise (repeatable)")
+    parser.add_argument("--save-index", default=None, help="also write the map built from --map as an index")
+    parser.add_argument("--cloud", nargs="+", action="extend", default=[], metavar="FILE",
+                        help="cloud file(s) to recognise (repeatable)")
     parser.add_argument("-k", type=int, default=5, help="number of places to return")
+    parser.add_argument("--exact", action="store_true",
+                        help="exact search even where the index holds a faiss index")
+    parser.add_argument("--json", action="store_true", help="one JSON object per cloud")
     parser.add_argument("--plot", default=None, metavar="OUT.png",
                         help="draw the query and its top-k places in bird's-eye view (one --cloud)")
     parser.add_argument("--position", type=float, nargs=2, default=None, metavar=("NORTHING", "EASTING"),
@@ -28,8 +39,8 @@ def add_arguments(parser) -> None:
 
 
 def run(args) -> int:
-    from ..errors import LifelongPRError
-    from ..inference import PlaceIndex, PlaceRecognizer
+    from ..errors import ConfigError, LifelongPRError
+    from ..inference import PlaceRecognizer
 
     if args.plot is not None:  # refused before the model and the map are loaded
         plot = Path(args.plot)
@@ -37,15 +48,26 @@ def run(args) -> int:
             raise LifelongPRError(f"--plot {plot}: folder {plot.parent} does not exist")
         if len(args.cloud) != 1:
             raise LifelongPRError(f"--plot draws one query: give exactly one --cloud (got {len(args.cloud)})")
-    recognizer = PlaceRecognizer(args.ckpt, device=args.device)
-    if args.map.endswith(".npz"):
-        recognizer.index = PlaceIndex.load(args.map)
+
+    if (args.index is None) == (args.map is None):
+        raise ConfigError("query: give the map either as --index IDX or as --ckpt C --map DB.pickle")
+    if args.map is not None and args.ckpt is None:
+        raise ConfigError("query --map: the model to describe the map with is needed (--ckpt)")
+    if args.k < 1:
+        raise ConfigError(f"query: -k must be at least 1, got {args.k}")
+    if not args.cloud:
+        raise ConfigError("query: no cloud to recognise (--cloud FILE...)")
+    if args.index is not None:
+        recognizer = PlaceRecognizer.from_index(args.index, args.ckpt, device=args.device)
     else:
-        recognizer.build_map_from_pickle(args.map, root=args.root, run=args.run)
-    if args.save_index:
-        recognizer.index.save(args.save_index)
-    for cloud in args.cloud:
-        places = recognizer.recognise(cloud, args.k)
+        recognizer = PlaceRecognizer(args.ckpt, device=args.device)
+        recognizer.build_map_from_pickle(args.map, root=args.root, run=args.run, progress=None)
+        if args.save_index:
+            recognizer.index.save(args.save_index)
+    if args.exact:
+        recognizer.index = _exact_view(recognizer.index)
+    answers = recognizer.recognise_many(args.cloud, args.k)
+    for cloud, places in zip(args.cloud, answers):
         answer = {"cloud": str(Path(cloud)), "places": places}
         if args.plot is not None:
             from ..data.clouds import read_cloud
@@ -53,5 +75,20 @@ def run(args) -> int:
 
             answer["plot"] = str(plot_retrieval(read_cloud(cloud), places, args.plot, args.position,
                                                 args.radius, query_name=Path(cloud).name))
-        print(json.dumps(answer))
+        if args.json:
+            print(json.dumps(answer))
+            continue
+        if "plot" in answer:
+            print(f"plot: {answer['plot']}")
+        print(f"{cloud}:")
+        for p in places:
+            print(f"  {p['rank']:>2}. {p['path']}  northing {p['northing']:.2f}  easting "
+                  f"{p['easting']:.2f}  distance {p['distance']:.4f}")
     return 0
+
+
+def _exact_view(index):
+    """The same map searched exactly (the faiss structure left out)."""
+    from ..inference import PlaceIndex
+
+    return PlaceIndex(index.descriptors, index.paths, index.positions, kind="exact", info=index.info)
