@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 
 from ..config import RunConfig, build_run_config
 
@@ -24,6 +25,8 @@ def add_run_arguments(parser: argparse.ArgumentParser, method: bool = True) -> N
     parser.add_argument("--seed", type=int, default=None)
     add_device_argument(parser, default=None)
     parser.add_argument("--precision", default=None, choices=["fp32", "bf16", "auto"])
+    parser.add_argument("--dist-backend", default="auto", choices=["auto", "gloo", "nccl"],
+                        help="process group of a torchrun launch (auto: nccl on CUDA, gloo on CPU)")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
@@ -48,3 +51,15 @@ def announce_finished(runner, out, what: str = "run") -> None:
     runner.check_same_config()
     if runner.status() == "finished":
         print(f"{out}: finished {what}, skipped (delete it to run again)")
+
+
+
+@contextlib.contextmanager
+def lifelong_run(args, cfg: RunConfig, **kwargs):
+    """A :class:`LifelongRun` of ``cfg`` in ``args.out``, inside the process group of a torchrun
+    launch (a plain run otherwise); the group is left cleanly when the block ends."""
+    from ..engine.distributed import distributed_session
+    from ..engine.runner import LifelongRun
+
+    with distributed_session(cfg.device, getattr(args, "dist_backend", "auto")) as dist:
+        yield LifelongRun(cfg, args.out, progress=not args.quiet, dist=dist, **kwargs)

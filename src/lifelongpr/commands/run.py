@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 
-from ._common import add_run_arguments, announce_finished, assemble_config
+from ._common import add_run_arguments, announce_finished, assemble_config, lifelong_run
 
 
 def add_arguments(parser) -> None:
@@ -15,12 +15,13 @@ def add_arguments(parser) -> None:
 
 
 def run(args) -> int:
-    from ..engine.runner import LifelongRun
-
     cfg = assemble_config(args, args.method)
-    runner = LifelongRun(cfg, args.out, progress=not args.quiet)
-    announce_finished(runner, args.out)
-    results = runner.run(resume=True if args.resume else None)
-    print((runner.out / "results.md").read_text())
-    print(json.dumps({"metrics": results["metrics"], "out": str(runner.out)}))
+    with lifelong_run(args, cfg) as runner:
+        if runner.dist.is_main:
+            announce_finished(runner, args.out)
+        results = runner.run(resume=True if args.resume else None)
+        if runner.dist.is_main:
+            print((runner.out / "results.md").read_text())
+            print(json.dumps({"metrics": results["metrics"], "out": str(runner.out),
+                              "world_size": runner.dist.world_size}))
     return 0

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 
-from ._common import add_run_arguments, announce_finished, assemble_config
+from ._common import add_run_arguments, announce_finished, assemble_config, lifelong_run
 
 
 def add_arguments(parser) -> None:
@@ -13,14 +13,14 @@ def add_arguments(parser) -> None:
 
 
 def run(args) -> int:
-    from ..engine.runner import LifelongRun
-
     cfg = assemble_config(args, "ft")
-    runner = LifelongRun(cfg, args.out, environments=[args.env], progress=not args.quiet)
-    announce_finished(runner, args.out, "training")
-    results = runner.run()
-    row = results["stages"][-1]
-    print(json.dumps({"environment": args.env, "recall@1": row["recall@1"][args.env],
-                      "recall@1%": row["recall@1%"][args.env],
-                      "model": str(runner.out / "model.pt"), "seconds": results["seconds"]}))
+    with lifelong_run(args, cfg, environments=[args.env]) as runner:
+        if runner.dist.is_main:
+            announce_finished(runner, args.out, "training")
+        results = runner.run()
+        if runner.dist.is_main:
+            row = results["stages"][-1]
+            print(json.dumps({"environment": args.env, "recall@1": row["recall@1"][args.env],
+                              "recall@1%": row["recall@1%"][args.env],
+                              "model": str(runner.out / "model.pt"), "seconds": results["seconds"]}))
     return 0

@@ -25,6 +25,7 @@ from ..errors import CheckpointError, ConfigError
 from ..progress import progress_bar
 from .checkpoint import load_checkpoint, save_checkpoint
 from .devices import resolve_device, resolve_precision, set_deterministic
+from .distributed import DistributedContext
 from .plan import plan_summary, training_plan
 from .trainer import Trainer, derive_seed
 
@@ -100,8 +101,10 @@ class LifelongRun:
 
     def __init__(self, cfg: RunConfig, out_dir: str | Path, protocol: Protocol | None = None,
                  environments: list[str] | None = None, progress: bool = True,
-                 hooks: Sequence = ()) -> None:
+                 hooks: Sequence = (), dist: DistributedContext | None = None) -> None:
         self.cfg = cfg
+        # a multi-process run (torchrun): rank 0 evaluates, selects and writes; see engine/distributed
+        self.dist = dist or DistributedContext()
         self.out = Path(out_dir)
         self.protocol = protocol or load_protocol(cfg.protocol, cfg.data_root or None)
         if environments is not None:
@@ -109,13 +112,17 @@ class LifelongRun:
                 self.protocol, environments=[self.protocol.environment(n) for n in environments])
         if not self.protocol.environments:
             raise ConfigError(f"protocol {self.protocol.name}: no environment to train on")
-        self.progress = progress
+        self.progress = progress and self.dist.is_main
         # a program's own trackers (lifelongpr.engine.tracking.MetricHook), beside cfg.log's
         self.extra_hooks = list(hooks)
         from .tracking import check_log_settings
 
         check_log_settings(cfg.log)
-        self.device = resolve_device(cfg.device)
+        self.device = self.dist.device if self.dist.active else resolve_device(cfg.device)
+        if self.dist.active and cfg.train.batch_size < self.dist.world_size:
+            raise ConfigError(f"train.batch_size {cfg.train.batch_size}: fewer clouds than the "
+                              f"{self.dist.world_size} processes, so a rank would have no batch; "
+                              f"use at most {cfg.train.batch_size} processes or a larger batch")
         self.precision = resolve_precision(cfg.train.precision, self.device)
         self.strategy = create_strategy(cfg)
         self.config_dict = to_dict(cfg)
@@ -163,10 +170,12 @@ class LifelongRun:
         if resume and status != "unfinished":
             raise CheckpointError(f"{self.out}: --resume given but there is no checkpoint to resume")
         check_protocol_data(self.protocol)
-        self.out.mkdir(parents=True, exist_ok=True)
-        write_json_atomic(self.out / "config.json",
-                          {"config": self.config_dict, "environments": self.protocol.names,
-                           "protocol": self.protocol.to_dict()})
+        if self.dist.is_main:
+            self.out.mkdir(parents=True, exist_ok=True)
+            write_json_atomic(self.out / "config.json",
+                              {"config": self.config_dict, "environments": self.protocol.names,
+                               "protocol": self.protocol.to_dict()})
+        self.dist.barrier()
         if self.cfg.threads > 0:
             torch.set_num_threads(self.cfg.threads)
         set_deterministic(self.device, self.cfg.deterministic)
@@ -219,9 +228,11 @@ class LifelongRun:
         eval_cache: dict = {}
         from .tracking import build_hooks
 
-        hooks = build_hooks(cfg.log, self.out) + self.extra_hooks
-        trainer = Trainer(cfg.train, cfg.seed, metrics_path=self.out / "metrics.jsonl", hooks=hooks,
-                          progress=self.progress, cloud_cache=train_cache)
+        # trackers write files: rank 0's alone
+        hooks = build_hooks(cfg.log, self.out) + self.extra_hooks if self.dist.is_main else []
+        trainer = Trainer(cfg.train, cfg.seed,
+                          metrics_path=self.out / "metrics.jsonl" if self.dist.is_main else None,
+                          hooks=hooks, progress=self.progress, cloud_cache=train_cache, dist=self.dist)
         tuples_by_env: dict[str, list] = {}
 
         def tuples_of(index: int):
@@ -288,12 +299,15 @@ class LifelongRun:
             eval_started = time.perf_counter()
             row, one_percent, details = {}, {}, {}
             model.eval()
+            if self.dist.is_main:
+                for e in range(stage + 1):
+                    result = evaluate_environment(describe, envs[e])
+                    row[envs[e].name] = result["recall@1"]
+                    one_percent[envs[e].name] = result["recall@1%"]
+                    details[envs[e].name] = result["sets"]
+            row, one_percent, details = self.dist.broadcast_object((row, one_percent, details))
             for e in range(stage + 1):
-                result = evaluate_environment(describe, envs[e])
-                matrix[stage][e] = result["recall@1"]
-                row[envs[e].name] = result["recall@1"]
-                one_percent[envs[e].name] = result["recall@1%"]
-                details[envs[e].name] = result["sets"]
+                matrix[stage][e] = row[envs[e].name]
             eval_seconds = time.perf_counter() - eval_started
 
             # update the replay memory with this environment
@@ -302,10 +316,13 @@ class LifelongRun:
                 mem_started = time.perf_counter()
                 tuples = tuples_of(stage)
                 features = None
-                if mcfg.select == "greedy" or mcfg.forget == "greedy" or mcfg.infoq:
+                if self.dist.is_main and (mcfg.select == "greedy" or mcfg.forget == "greedy" or mcfg.infoq):
                     features = self._memory_features(model, describe, tuples)
                 rng = np.random.default_rng(derive_seed(cfg.seed, stage, 104729))
-                memory.update(env.name, tuples, policy, features=features, rng=rng)
+                if self.dist.is_main:  # replay selection and InfoQ: rank 0, then broadcast
+                    memory.update(env.name, tuples, policy, features=features, rng=rng)
+                if self.dist.active:
+                    memory.load_state_dict(self.dist.broadcast_object(memory.state_dict()))
                 memory_seconds = time.perf_counter() - mem_started
 
             stages.append({
@@ -322,8 +339,9 @@ class LifelongRun:
                 hook.stage(stage, row, one_percent)
             summary = ", ".join(f"{k} {v:.1f}" for k, v in row.items())
             trained = f"base model {cfg.base_model}" if from_base else f"{train_seconds:.0f}s train"
-            log.info("[%s] stage %d/%d %s: R@1 %s (%s, %.0fs eval)", cfg.method.get("name"),
-                     stage + 1, T, env.name, summary, trained, eval_seconds)
+            if self.dist.is_main:
+                log.info("[%s] stage %d/%d %s: R@1 %s (%s, %.0fs eval)", cfg.method.get("name"),
+                         stage + 1, T, env.name, summary, trained, eval_seconds)
             stage += 1
             phase_index = 0
             stage_start_state = None
@@ -353,10 +371,13 @@ class LifelongRun:
             "seconds": float(sum(s["seconds"] for s in stages)),
             "precision": self.precision,
             "plan": self.plan,
+            "world_size": self.dist.world_size,
             "config": self.config_dict,
         }
-        write_json_atomic(self.out / RESULTS_FILE, results)
-        (self.out / "results.md").write_text(results_markdown(results))
+        if self.dist.is_main:
+            write_json_atomic(self.out / RESULTS_FILE, results)
+            (self.out / "results.md").write_text(results_markdown(results))
+        self.dist.barrier()  # no rank leaves before the results are written
         return results
 
     # ------------------------------------------------------------------------------------------
@@ -414,6 +435,8 @@ class LifelongRun:
         return features / np.maximum(norms, 1e-12)
 
     def _save(self, *, stage, phase, phase_state, model, matrix, stages, memory, stage_start) -> None:
+        if not self.dist.is_main:
+            return
         save_checkpoint(self.out / CHECKPOINT_FILE, {
             "stage": stage, "phase": phase, "phase_state": phase_state,
             "model": model.state_dict() if phase_state is not None else None,
@@ -428,6 +451,8 @@ class LifelongRun:
     def _save_model(self, model, path: Path, environments: list[str]) -> None:
         from ..models.registry import model_spec
 
+        if not self.dist.is_main:
+            return
         save_checkpoint(path, {
             "kind": "model", "model": model_spec(model.backbone), "state": model.state_dict(),
             "prompt": self._prompt_cfg() if model.prompt is not None else None,

@@ -21,6 +21,7 @@ from ..config import TrainConfig
 from ..progress import bars_drawn, progress_bar
 from ..strategies.base import Phase, StageContext, Strategy
 from .devices import autocast, loader_settings
+from .distributed import DistributedContext, split_batches
 
 log = logging.getLogger(__name__)
 
@@ -93,8 +94,9 @@ class Trainer:
 
     def __init__(self, train_cfg: TrainConfig, seed: int, metrics_path: Path | None = None,
                  progress: bool = True, cloud_cache: dict | None = None,
-                 hooks: Sequence = ()) -> None:
+                 hooks: Sequence = (), dist: DistributedContext | None = None) -> None:
         self.cfg = train_cfg
+        self.dist = dist or DistributedContext()
         self.seed = seed
         self.metrics_path = metrics_path
         self.progress = progress
@@ -122,6 +124,11 @@ class Trainer:
 
         model = ctx.model
         set_phase_trainable(model, phase)
+        # every rank starts the phase from rank 0's weights (they are equal by seed; this is a check
+        # that costs one broadcast)
+        self.dist.broadcast_parameters(model)
+        for module in strategy.extra_modules().values():
+            self.dist.broadcast_parameters(module)
         groups = parameter_groups(model, strategy.extra_trainable(phase), phase)
         params = [p for g in groups for p in g["params"]]
         optimizer = build_optimizer(groups, phase)
@@ -172,15 +179,17 @@ class Trainer:
                 if pin:
                     batch.clouds = batch.clouds.pin_memory()
                 batch = batch.to(ctx.device, non_blocking=pin)
+                self.dist.check_batch(len(batch), f"stage {ctx.stage} {phase.name} epoch {epoch + 1}")
                 strategy.before_batch(ctx, phase, epoch)
                 optimizer.zero_grad(set_to_none=True)
-                with autocast(ctx.precision, ctx.device):
+                with autocast(ctx.precision, ctx.device), split_batches(self.dist):
                     loss, stats = strategy.batch_loss(ctx, phase, batch, epoch)
                 if not torch.isfinite(loss):
                     raise FloatingPointError(f"stage {ctx.stage} {phase.name} epoch {epoch + 1}: "
                                              f"loss is {float(loss)}")
                 if loss.requires_grad:
                     loss.backward()
+                    self.dist.sum_gradients(params)
                     if self.cfg.grad_clip > 0:
                         torch.nn.utils.clip_grad_norm_(params, self.cfg.grad_clip)
                     optimizer.step()
@@ -201,8 +210,10 @@ class Trainer:
             self._log(record)
             for hook in self.hooks:
                 hook.epoch(record)
-            # one line per epoch where no bar shows the progress (redirected output, --quiet)
-            log.log(logging.DEBUG if bars_drawn(self.progress) else logging.INFO,
+            # one line per epoch where no bar shows the progress (redirected output, --quiet); the
+            # other ranks of a multi-process run keep quiet
+            quiet = bars_drawn(self.progress) or not self.dist.is_main
+            log.log(logging.DEBUG if quiet else logging.INFO,
                     "stage %d %s %s epoch %d/%d: loss %.4f, %d batches of %d, %.1f s",
                     ctx.stage + 1, ctx.env, phase.name, epoch + 1, phase.epochs,
                     means.get("loss", float("nan")), count, record["batch_size"], record["seconds"])

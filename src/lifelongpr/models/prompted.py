@@ -22,6 +22,14 @@ class PromptedModel(nn.Module):
         self.prompt = prompt
 
     def forward(self, clouds: torch.Tensor, use_prompt: bool = True) -> torch.Tensor:
+        from ..engine.distributed import batch_split
+
+        split = batch_split()  # a training step of a multi-process run: this rank's share
+        if split is not None:
+            return split(self._describe, clouds, use_prompt)
+        return self._describe(clouds, use_prompt)
+
+    def _describe(self, clouds: torch.Tensor, use_prompt: bool) -> torch.Tensor:
         prompt = self.prompt(clouds) if (use_prompt and self.prompt is not None) else None
         return self.backbone(clouds, prompt)
 
