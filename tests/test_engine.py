@@ -234,13 +234,13 @@ def test_train_eval_and_query(protocol, trained, tmp_path, capsys):
     cloud = sets.queries[1].paths[0]
     index = tmp_path / "map.npz"
     assert main(["query", "--ckpt", str(trained / "model.pt"), "--map", str(database), "--root", str(root),
-                 "--run", "0", "--save-index", str(index), "--cloud", str(cloud), "-k", "3"]) == 0
+                 "--run", "0", "--save-index", str(index), "--cloud", str(cloud), "-k", "3", "--json"]) == 0
     answer = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert len(answer["places"]) == 3 and answer["places"][0]["rank"] == 1
     assert answer["places"][0]["distance"] <= answer["places"][1]["distance"]
     # the saved index answers the same
     assert main(["query", "--ckpt", str(trained / "model.pt"), "--map", str(index), "--cloud", str(cloud),
-                 "-k", "3"]) == 0
+                 "-k", "3", "--json"]) == 0
     again = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert [p["path"] for p in again["places"]] == [p["path"] for p in answer["places"]]
 

@@ -18,7 +18,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--ckpt", default=None,
                         help="a run's model.pt (default with --index: the checkpoint the index records)")
     parser.add_argument("--map", default=None,
-                        help="an evaluation database pickle to describe now (instead of --index)")
+                        help="an evaluation database pickle to describe now (an index .npz: as --index)")
     parser.add_argument("--root", default=None, help="folder the map pickle's submap paths are relative to")
     parser.add_argument("--run", type=int, default=None, help="use only this run of the database pickle")
     parser.add_argument("--save-index", default=None, help="also write the map built from --map as an index")
@@ -48,7 +48,8 @@ def run(args) -> int:
             raise LifelongPRError(f"--plot {plot}: folder {plot.parent} does not exist")
         if len(args.cloud) != 1:
             raise LifelongPRError(f"--plot draws one query: give exactly one --cloud (got {len(args.cloud)})")
-
+    if args.index is None and args.map is not None and args.map.endswith(".npz"):
+        args.index, args.map = args.map, None  # --map with an index file: as --index
     if (args.index is None) == (args.map is None):
         raise ConfigError("query: give the map either as --index IDX or as --ckpt C --map DB.pickle")
     if args.map is not None and args.ckpt is None:

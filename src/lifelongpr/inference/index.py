@@ -248,7 +248,9 @@ class PlaceIndex:
         try:
             with np.load(path, allow_pickle=False) as data:
                 if not hasattr(data, "files") or "header" not in data.files:
-                    raise DataError(f"{path}: not a place index written by lifelongpr (no header)")
+                    raise DataError(f"{path}: not a place index written by lifelongpr (no header; an "
+                                    f"index of an older lifelongpr? build it again with "
+                                    f"lifelongpr index build)")
                 header = json.loads(data["header"].tobytes().decode())
                 if not isinstance(header, dict) or header.get("format") != FORMAT:
                     raise DataError(f"{path}: not a place index written by lifelongpr")
