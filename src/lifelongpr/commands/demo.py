@@ -33,58 +33,88 @@ def add_arguments(parser) -> None:
     parser.add_argument("--quiet", action="store_true")
 
 
-def run(args) -> int:
+def _settings(args) -> dict:
     from ..config import read_yaml, resolve_config_file
-    from ..data.synth import generate_protocol
+    from ..errors import ConfigError
+
+    path = args.config or resolve_config_file("demo", "experiments")
+    settings = read_yaml(path)
+    for key, kind in (("protocol", str), ("scale", str), ("backbone", str), ("methods", list)):
+        if not isinstance(settings.get(key), kind):
+            raise ConfigError(f"{path}: {key}: expected a {kind.__name__}, got {settings.get(key)!r}")
+    for key in ("overrides",):
+        if not isinstance(settings.get(key, []), list):
+            raise ConfigError(f"{path}: {key}: expected a list of KEY=VALUE strings")
+    if not isinstance(settings.get("method_overrides") or {}, dict):
+        raise ConfigError(f"{path}: method_overrides: expected a mapping of method name to a list")
+    return settings
+
+
+def run(args) -> int:
+    from ..data import synth
+    from ..data.synth.domains import get_protocol, get_scale
+    from ..engine.lock import hold_run_directory
+    from ..engine.runner import LifelongRun, check_run_config
     from ..errors import ConfigError
     from ..evaluation.report import write_report
+    from ..strategies import STRATEGIES
     from ._common import assemble_config
 
-    settings = read_yaml(args.config or resolve_config_file("demo", "experiments"))
+    settings = _settings(args)
     out = Path(args.out)
     started = time.perf_counter()
     data_dir = out / "data"
+    protocol_path = data_dir / "protocol.yaml"
     # every training seed sees the data of the config's seed, so seed-to-seed differences are the
     # training's own noise, as the paper's seeds share one benchmark
     data_seed = int(settings.get("seed", 0))
     seeds = list(dict.fromkeys(args.seeds)) if args.seeds else [data_seed]
     if len(seeds) != len(args.seeds or seeds):
         raise ConfigError(f"--seeds: a seed is given twice ({' '.join(map(str, args.seeds))})")
-    print(f"[demo] generating {settings['protocol']} ({settings['scale']} scale) in {data_dir}")
-    summary = generate_protocol(settings["protocol"], data_dir, scale=settings["scale"],
-                                seed=data_seed, progress=not args.quiet)
-    protocol_path = summary["path"]
     methods = args.methods.split(",") if args.methods else list(settings["methods"])
-    run_dirs = []
-    from ..engine.runner import LifelongRun
-    from ..strategies import STRATEGIES
+    if not methods or any(not m for m in methods):
+        raise ConfigError(f"--methods {args.methods!r}: expected comma-separated method names")
 
-    # the methods whose first stage is plain training start from one base model per seed, trained
-    # by the first of them (as the paper starts every method from one Oxford-trained backbone; a
-    # base model of another seed is refused)
-    base_models: dict[int, str] = {}
-    for seed, method in itertools.product(seeds, methods):
-        base_model = base_models.get(seed)
+    def namespace(method: str, seed: int) -> argparse.Namespace:
         folder = method if seed == data_seed else f"{method}-seed{seed}"
-        ns = argparse.Namespace(protocol=str(protocol_path), data_root=None, backbone=settings["backbone"],
-                                out=str(out / "runs" / folder), config=None,
-                                overrides=list(settings.get("overrides", []))
-                                + list((settings.get("method_overrides") or {}).get(method, [])),
-                                seed=seed, device=args.device, precision=None)
-        strategy = STRATEGIES.get(method)  # an unknown method is reported by assemble_config
-        shares_base = strategy is not None and strategy.plain_first_stage
-        if shares_base and base_model is not None:
-            ns.overrides.append(f"base_model={base_model}")
-        run = LifelongRun(assemble_config(ns, method), ns.out, progress=not args.quiet)
-        seed_text = f" (seed {seed})" if len(seeds) > 1 else ""
-        print(f"[demo] {method}{seed_text}: training on {' -> '.join(run.protocol.names)}"
-              + (f" (first stage: {method if base_model is None else 'the shared base model'})"
-                 if shares_base else ""))
-        run.run()
-        if shares_base and base_model is None:
-            base_models[seed] = str(Path(ns.out) / "stage_0.pt")
-        run_dirs.append(ns.out)
-    table = write_report(run_dirs, out / "report")
+        return argparse.Namespace(
+            protocol=str(protocol_path), data_root=None, backbone=settings["backbone"],
+            out=str(out / "runs" / folder), config=None,
+            overrides=list(settings.get("overrides", []))
+            + list((settings.get("method_overrides") or {}).get(method, [])),
+            seed=seed, device=args.device, precision=None)
+
+    # every method, its configuration and the data set are checked before anything is written
+    stages = len(get_protocol(settings["protocol"]))
+    get_scale(settings["scale"])
+    for method in methods:
+        check_run_config(assemble_config(namespace(method, data_seed), method), stages)
+
+    with hold_run_directory(out):
+        print(f"[demo] generating {settings['protocol']} ({settings['scale']} scale) in {data_dir}")
+        synth.generate_protocol(settings["protocol"], data_dir, scale=settings["scale"],
+                                seed=data_seed, progress=not args.quiet)
+        run_dirs = []
+        # the methods whose first stage is plain training start from one base model per seed,
+        # trained by the first of them (as the paper starts every method from one Oxford-trained
+        # backbone; a base model of another seed is refused)
+        base_models: dict[int, str] = {}
+        for seed, method in itertools.product(seeds, methods):
+            base_model = base_models.get(seed)
+            ns = namespace(method, seed)
+            shares_base = STRATEGIES[method].plain_first_stage
+            if shares_base and base_model is not None:
+                ns.overrides.append(f"base_model={base_model}")
+            run = LifelongRun(assemble_config(ns, method), ns.out, progress=not args.quiet)
+            seed_text = f" (seed {seed})" if len(seeds) > 1 else ""
+            print(f"[demo] {method}{seed_text}: training on {' -> '.join(run.protocol.names)}"
+                  + (f" (first stage: {method if base_model is None else 'the shared base model'})"
+                     if shares_base else ""))
+            run.run()
+            if shares_base and base_model is None:
+                base_models[seed] = str(Path(ns.out) / "stage_0.pt")
+            run_dirs.append(ns.out)
+        table = write_report(run_dirs, out / "report")
     print(table)
     if len(seeds) == 1:
         print(f"[demo] one seed ({seeds[0]}): the table shows single runs, with no intervals and no "

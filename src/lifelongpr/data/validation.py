@@ -139,14 +139,17 @@ def write_validation_protocol(protocol: str | Path | Protocol, out, fraction: fl
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise DataError(f"{out}: --out must be a directory")
-    environments, summary = [], []
+    # every environment is split (and any refusal raised) before the first file is written
+    splits = []
     for env in proto.environments:
         tuples = load_training_tuples(env.train, root=env.root)
         # the radius that makes two submaps the same place in this environment's own evaluation
         multi = any(ev.mode == "multi-session" for ev in env.evaluation)
         same_place = env.thresholds.true_neighbour if multi else env.thresholds.revisit_radius
-        split = split_validation(tuples, env.thresholds.negative if buffer is None else buffer,
-                                 same_place, fraction, seed, source=str(env.train))
+        splits.append(split_validation(tuples, env.thresholds.negative if buffer is None else buffer,
+                                       same_place, fraction, seed, source=str(env.train)))
+    environments, summary = [], []
+    for env, split in zip(proto.environments, splits):
         folder = out / env.name
         folder.mkdir(parents=True, exist_ok=True)
         write_training_tuples(folder / "training_queries.pickle", split.train, root=env.root,

@@ -8,6 +8,7 @@ atomically after every epoch, so a run killed at any moment continues from its l
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import logging
@@ -21,11 +22,13 @@ import torch
 
 from ..config import RunConfig, merge_dicts, to_dict
 from ..data.protocol import Protocol, check_protocol_data, load_protocol
-from ..errors import CheckpointError, ConfigError
+from ..errors import CheckpointError, ConfigError, DataError
+from ..jsonfile import read_json_object
 from ..progress import progress_bar
 from .checkpoint import load_checkpoint, save_checkpoint
 from .devices import resolve_device, resolve_precision, set_deterministic
 from .distributed import DistributedContext
+from .lock import hold_run_directory
 from .plan import plan_summary, training_plan
 from .trainer import Trainer, derive_seed
 
@@ -55,12 +58,65 @@ def create_strategy(cfg: RunConfig):
 
 
 def create_run_model(cfg: RunConfig, device: torch.device):
+    """The run's model; a backbone its ``model.params`` cannot build is a ConfigError."""
+    from ..errors import LifelongPRError
     from ..models import create_model
     from ..models.prompted import PromptedModel
 
     torch.manual_seed(derive_seed(cfg.seed, 7919))
-    backbone = create_model(cfg.model.backbone, **cfg.model.params)
+    try:
+        backbone = create_model(cfg.model.backbone, **cfg.model.params)
+    except LifelongPRError as exc:
+        raise ConfigError(f"model.params: {exc}") from None
+    except (TypeError, ValueError, KeyError, AssertionError) as exc:
+        raise ConfigError(f"model.params: {cfg.model.backbone} cannot be built with "
+                          f"{cfg.model.params} ({type(exc).__name__}: {exc})") from None
     return PromptedModel(backbone).to(device)
+
+
+PHASE_OPTIMIZERS = ("adam", "sgd")
+PHASE_TRAINABLE = ("all", "backbone", "prompt")
+
+
+def check_schedule(strategy, stages: int) -> None:
+    """Refuse, naming the stage and phase, a schedule the trainer would fail on mid-run."""
+    import math
+
+    for stage in range(stages):
+        for phase in strategy.phases(stage):
+            where = f"schedule of stage {stage + 1}, phase {phase.name!r}"
+            if not isinstance(phase.epochs, int) or phase.epochs < 1:
+                raise ConfigError(f"{where}: epochs must be a positive integer, got {phase.epochs!r}")
+            if not math.isfinite(phase.lr) or phase.lr <= 0:
+                raise ConfigError(f"{where}: the learning rate must be a positive number, got {phase.lr!r}")
+            if not math.isfinite(phase.weight_decay) or phase.weight_decay < 0:
+                raise ConfigError(f"{where}: weight decay must be >= 0, got {phase.weight_decay!r}")
+            if not math.isfinite(phase.lr_gamma) or phase.lr_gamma <= 0:
+                raise ConfigError(f"{where}: lr_gamma must be a positive number, got {phase.lr_gamma!r}")
+            if any(not isinstance(m, int) or m < 1 for m in phase.milestones):
+                raise ConfigError(f"{where}: milestones must be positive epoch numbers, got "
+                                  f"{phase.milestones!r}")
+            if phase.optimizer not in PHASE_OPTIMIZERS:
+                raise ConfigError(f"{where}: unknown optimiser {phase.optimizer!r} (valid: "
+                                  f"{', '.join(PHASE_OPTIMIZERS)})")
+            if phase.trainable not in PHASE_TRAINABLE:
+                raise ConfigError(f"{where}: trainable must be one of {', '.join(PHASE_TRAINABLE)}, "
+                                  f"got {phase.trainable!r}")
+
+
+def check_train_settings(cfg: RunConfig) -> None:
+    """Loop settings the trainer would only trip over after the first checkpoint."""
+    train = cfg.train
+    for key in ("batch_size", "batch_size_limit", "eval_batch_size"):
+        if getattr(train, key) < 1:
+            raise ConfigError(f"train.{key}: expected a positive integer, got {getattr(train, key)!r}")
+    if train.batch_size_limit < train.batch_size:
+        raise ConfigError(f"train.batch_size_limit: {train.batch_size_limit} is below train.batch_size "
+                          f"{train.batch_size}")
+    if train.batches_per_epoch < 0:
+        raise ConfigError(f"train.batches_per_epoch: expected >= 0, got {train.batches_per_epoch!r}")
+    if cfg.memory.k_total < 0:
+        raise ConfigError(f"memory.k_total: expected >= 0, got {cfg.memory.k_total!r}")
 
 
 def prepare_model_for_state(model, state: dict, prompt_cfg: dict | None) -> None:
@@ -90,10 +146,34 @@ def _json_default(obj):
     raise TypeError(f"not JSON serialisable: {type(obj).__name__}")
 
 
+def load_results(path: Path) -> dict:
+    """A finished run's ``results.json``, checked to hold what its readers use."""
+    from ..evaluation import RecallMatrix
+
+    data = read_json_object(path)
+    if data.get("status") != "finished":
+        raise DataError(f"{path}: expected 'status': 'finished', got {data.get('status')!r}")
+    RecallMatrix.from_json(data, source=str(path))
+    metrics = data.get("metrics")
+    if not isinstance(metrics, dict) or not all(isinstance(metrics.get(k), (int, float))
+                                                for k in ("mR@1", "mIR@1", "F")):
+        raise DataError(f"{path}: field 'metrics' must hold numbers mR@1, mIR@1 and F")
+    return data
+
+
 def write_json_atomic(path: Path, data) -> None:
     tmp = path.with_name(f".{path.name}.tmp")
     tmp.write_text(json.dumps(data, indent=2, default=_json_default))
     os.replace(tmp, path)
+
+
+def check_run_config(cfg: RunConfig, stages: int, strategy=None, device: torch.device | None = None):
+    """Everything about a configuration that can be refused before a run writes: the method and
+    its parameters, the loop settings, every stage's schedule and the model. Returns the model."""
+    strategy = strategy if strategy is not None else create_strategy(cfg)
+    check_train_settings(cfg)
+    check_schedule(strategy, stages)
+    return create_run_model(cfg, device if device is not None else torch.device("cpu"))
 
 
 class LifelongRun:
@@ -134,11 +214,9 @@ class LifelongRun:
         """``new``, ``finished`` or ``unfinished``."""
         results = self.out / RESULTS_FILE
         if results.is_file():
-            try:
-                if json.loads(results.read_text()).get("status") == "finished":
-                    return "finished"
-            except json.JSONDecodeError:
-                pass
+            # a damaged results.json is refused by name rather than silently trained over
+            if read_json_object(results).get("status") == "finished":
+                return "finished"
         if (self.out / CHECKPOINT_FILE).is_file():
             return "unfinished"
         return "new"
@@ -147,7 +225,9 @@ class LifelongRun:
         path = self.out / "config.json"
         if not path.is_file():
             return
-        stored = json.loads(path.read_text())
+        stored = read_json_object(path)
+        if not isinstance(stored.get("config", {}), dict):
+            raise DataError(f"{path}: field 'config' must be a JSON object")
         # a key added to the configuration after the run was written counts as its default value
         stored_config = merge_dicts(to_dict(RunConfig()), stored.get("config", {}))
         differ = _diff_keys(stored_config, self.config_dict)
@@ -163,30 +243,55 @@ class LifelongRun:
         ``resume=None`` continues an unfinished run of the same configuration and skips a finished
         one; ``resume=True`` insists on a checkpoint to continue from.
         """
+        status = self._check_status(resume)
+        if status == "finished":
+            return self._finished_results()
+        # everything that can be refused is checked before the first byte goes into the directory
+        model = self.validate(status)
+        # only the writing rank (rank 0 under torchrun) holds the directory
+        lock = hold_run_directory(self.out) if self.dist.is_main else contextlib.nullcontext()
+        with lock:
+            # checked again under the lock: another process may have written the directory since
+            status = self._check_status(resume)
+            if status == "finished":
+                return self._finished_results()
+            if self.dist.is_main:
+                write_json_atomic(self.out / "config.json",
+                                  {"config": self.config_dict, "environments": self.protocol.names,
+                                   "protocol": self.protocol.to_dict()})
+            self.dist.barrier()
+            if self.cfg.threads > 0:
+                torch.set_num_threads(self.cfg.threads)
+            set_deterministic(self.device, self.cfg.deterministic)
+            state = load_checkpoint(self.out / CHECKPOINT_FILE) if status == "unfinished" else None
+            if self.progress:
+                log.info("%s", plan_summary(self.plan))
+            return self._run(state, model)
+
+    def _check_status(self, resume: bool | None) -> str:
         self.check_same_config()
         status = self.status()
-        if status == "finished":
-            return json.loads((self.out / RESULTS_FILE).read_text())
-        if resume and status != "unfinished":
+        if resume and status == "new":
             raise CheckpointError(f"{self.out}: --resume given but there is no checkpoint to resume")
+        return status
+
+    def _finished_results(self) -> dict:
+        return load_results(self.out / RESULTS_FILE)
+
+    def validate(self, status: str = "new"):
+        """Check the protocol's files, the model, the schedule and the base model without writing
+        anything; returns the freshly built model."""
+        if self.out.exists() and not self.out.is_dir():
+            raise ConfigError(f"--out {self.out}: exists and is not a directory")
         check_protocol_data(self.protocol)
-        if self.dist.is_main:
-            self.out.mkdir(parents=True, exist_ok=True)
-            write_json_atomic(self.out / "config.json",
-                              {"config": self.config_dict, "environments": self.protocol.names,
-                               "protocol": self.protocol.to_dict()})
-        self.dist.barrier()
-        if self.cfg.threads > 0:
-            torch.set_num_threads(self.cfg.threads)
-        set_deterministic(self.device, self.cfg.deterministic)
-        state = load_checkpoint(self.out / CHECKPOINT_FILE) if status == "unfinished" else None
-        if self.progress:
-            log.info("%s", plan_summary(self.plan))
-        return self._run(state)
+        model = check_run_config(self.cfg, len(self.protocol.environments), self.strategy, self.device)
+        if self.cfg.base_model and status == "new":
+            self._load_base_model(model)
+        return model
 
     # ------------------------------------------------------------------------------------------
 
-    def _run(self, state: dict | None) -> dict:
+    def _run(self, state: dict | None, model) -> dict:
         from ..data.benchmark import load_training_tuples
         from ..data.loader import TrainingSource
         from ..evaluation import RecallMatrix
@@ -198,7 +303,6 @@ class LifelongRun:
         cfg, envs = self.cfg, self.protocol.environments
         names = self.protocol.names
         T = len(envs)
-        model = create_run_model(cfg, self.device)
         memory = ReplayMemory(k_total=cfg.memory.k_total)
         mcfg = cfg.memory
         policy = SelectionPolicy(select=mcfg.select, forget=mcfg.forget, infoq=mcfg.infoq, tau=mcfg.tau,

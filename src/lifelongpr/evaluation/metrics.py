@@ -20,7 +20,6 @@ Both F variants average over the environments before the last one; ``F = 0`` for
 
 from __future__ import annotations
 
-import json
 import math
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -139,18 +138,10 @@ class RecallMatrix:
         """Build from a dict with ``environments`` and ``recall_matrix`` (e.g. a run's parsed
         results.json), or from the path of such a JSON file."""
         if isinstance(obj, (str, Path)):
-            path = Path(obj)
-            source = source or str(path)
-            try:
-                text = path.read_text(encoding="utf-8")
-            except FileNotFoundError:
-                raise DataError(f"{path}: no such file") from None
-            except (OSError, UnicodeDecodeError) as exc:
-                raise DataError(f"{path}: cannot read ({exc})") from None
-            try:
-                obj = json.loads(text)
-            except json.JSONDecodeError as exc:
-                raise DataError(f"{path}: not valid JSON ({exc})") from None
+            from ..jsonfile import read_json_object
+
+            source = source or str(obj)
+            obj = read_json_object(obj)
         source = source or "recall matrix"
         if not isinstance(obj, Mapping):
             raise DataError(f"{source}: expected a JSON object with 'environments' and 'recall_matrix'")

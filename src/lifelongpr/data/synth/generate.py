@@ -252,21 +252,40 @@ def _manifest(plan: DomainPlan) -> dict:
             "sizes": plan.sizes}
 
 
-def _check_manifest(root: Path, manifest: dict):
+def _check_manifest(root: Path, manifest: dict) -> None:
+    """Refuse a folder that holds another domain, seed or scale (reads only)."""
     file = root / "synth.json"
-    if file.is_file():
+    if file.exists():
         try:
-            old = json.loads(file.read_text())
-        except ValueError:
+            old = json.loads(file.read_text(encoding="utf-8"))
+        except (OSError, ValueError):  # unreadable, not UTF-8, not JSON
             old = None
         if old != manifest:
             raise ConfigError(f"{file}: this folder holds {plan_summary(old)}, not "
                               f"{plan_summary(manifest)}: use another --out folder (or delete it)")
-    else:
-        from ..clouds import atomic_write_bytes
 
+
+def _write_manifest(root: Path, manifest: dict) -> None:
+    from ..clouds import atomic_write_bytes
+
+    file = root / "synth.json"
+    if not file.is_file():
         root.mkdir(parents=True, exist_ok=True)
         atomic_write_bytes(file, (json.dumps(manifest, indent=1) + "\n").encode())
+
+
+def _check_caster(caster: str) -> None:
+    from .raycast import CASTERS, embree_available
+
+    if caster not in CASTERS:
+        raise ConfigError(f"--caster {caster!r}: unknown caster; valid casters: {', '.join(CASTERS)}")
+    if caster == "embree" and not embree_available():
+        raise ConfigError("--caster embree: needs the embreex package (pip install embreex)")
+
+
+def _check_out(out: Path) -> None:
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"--out {out}: exists and is not a directory")
 
 
 def plan_summary(m) -> str:
@@ -384,7 +403,11 @@ def generate_domain(name: str, out, scale="tiny", seed: int = 0, *, caster: str 
     plan = plan_domain(name, scale, seed)
     out = Path(out)
     root = out / plan.spec.name
+    # everything that can be refused is checked before the first byte is written
+    _check_out(out)
+    _check_caster(caster)
     _check_manifest(root, _manifest(plan))
+    _write_manifest(root, _manifest(plan))
     ext = plan.spec.extension
     total = sum(len(r.s) for r in plan.runs)
     bar = _bar if _bar is not None else _progress(total, plan.spec.name, progress)
@@ -431,6 +454,12 @@ def generate_protocol(name: str, out, scale="small", seed: int = 0, *, caster: s
     """Generate every domain of protocol preset ``name`` and write ``out/protocol.yaml``."""
     domains = get_protocol(name)
     sizes = get_scale(scale)
+    out = Path(out)
+    _check_out(out)
+    _check_caster(caster)
+    for d in domains:  # a later domain's folder of another seed or scale is refused up front
+        plan = plan_domain(d, sizes, seed)
+        _check_manifest(out / plan.spec.name, _manifest(plan))
     plans_total = 0
     for d in domains:
         spec = get_domain(d)
