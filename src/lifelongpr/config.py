@@ -78,7 +78,12 @@ def _coerce(value: Any, tp: Any, key: str) -> Any:
                 pass
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ConfigError(f"{key}: expected a number, got {value!r}")
-        return float(value)
+        if value != value:
+            raise ConfigError(f"{key}: expected a number, got NaN")
+        try:
+            return float(value)
+        except OverflowError:
+            raise ConfigError(f"{key}: expected a number, got an integer too large for a float") from None
     if tp is int:
         if isinstance(value, bool) or not isinstance(value, int):
             raise ConfigError(f"{key}: expected an integer, got {value!r}")
@@ -102,7 +107,7 @@ def from_dict(cls: type, data: Mapping[str, Any], prefix: str = "") -> Any:
         raise ConfigError(f"{prefix or cls.__name__}: expected a mapping, got {data!r}")
     hints = typing.get_type_hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls)}
-    unknown = sorted(set(data) - set(fields))
+    unknown = sorted(set(data) - set(fields), key=str)
     if unknown:
         where = f"{prefix}." if prefix else ""
         raise ConfigError(
@@ -164,19 +169,64 @@ def apply_overrides(data: dict, overrides: list[str] | None) -> dict:
     return data
 
 
+YAML_NODE_LIMIT = 100_000
+"""Values a configuration or protocol YAML may hold once its aliases are expanded: anchors that
+nest aliases (the "billion laughs") would otherwise expand exponentially when the mapping is
+copied into the configuration and written to ``config.json``."""
+
+
+def _expanded_size(data: Any, limit: int) -> int:
+    """Number of values in ``data`` with every shared (aliased) node counted each time it is
+    reached; stops counting past ``limit``."""
+    sizes: dict[int, int] = {}
+
+    def size(node: Any, depth: int) -> int:
+        if not isinstance(node, (dict, list)):
+            return 1
+        key = id(node)
+        if key in sizes:
+            return sizes[key]
+        if depth > 200:  # deeper than any configuration: counted as too big
+            return limit + 1
+        sizes[key] = limit + 1  # a node that contains itself (a recursive alias) is too big
+        children = node.items() if isinstance(node, dict) else enumerate(node)
+        total = 1
+        for child_key, child in children:
+            total += size(child_key, depth + 1) if isinstance(node, dict) else 0
+            total += size(child, depth + 1)
+            if total > limit:
+                break
+        sizes[key] = total
+        return total
+
+    return size(data, 0)
+
+
 def read_yaml(path: str | Path) -> dict:
-    """Read a YAML mapping; a missing file or a non-mapping top level names the file."""
+    """Read a YAML mapping; a missing file, bytes that are not UTF-8, invalid YAML, a non-mapping
+    top level or an alias bomb raise a ConfigError naming the file."""
     path = Path(path)
     if not path.is_file():
         raise ConfigError(f"{path}: no such file")
     try:
-        data = yaml.safe_load(path.read_text())
+        text = path.read_text(encoding="utf-8")
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{path}: not UTF-8 text ({exc}); expected a YAML file") from None
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read ({exc})") from None
+    try:
+        data = yaml.safe_load(text)
     except yaml.YAMLError as exc:
-        raise ConfigError(f"{path}: not valid YAML ({exc})") from None
+        raise ConfigError(f"{path}: not valid YAML ({' '.join(str(exc).split())})") from None
+    except RecursionError:
+        raise ConfigError(f"{path}: not valid YAML (nested too deeply)") from None
     if data is None:
         data = {}
     if not isinstance(data, dict):
         raise ConfigError(f"{path}: expected a YAML mapping at the top level")
+    if _expanded_size(data, YAML_NODE_LIMIT) > YAML_NODE_LIMIT:
+        raise ConfigError(f"{path}: holds more than {YAML_NODE_LIMIT} values once its aliases are "
+                          f"expanded (or nests deeper than 200 levels); expected a configuration")
     return data
 
 

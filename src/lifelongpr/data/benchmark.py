@@ -39,6 +39,7 @@ any other global raises :class:`UnsafePickleError` before anything is called.
 
 from __future__ import annotations
 
+import io
 import pickle
 import re
 from dataclasses import dataclass
@@ -48,7 +49,7 @@ from typing import Any, Literal, Optional, Sequence
 import numpy as np
 
 from ..errors import DataError
-from .clouds import PathLike, atomic_open
+from .clouds import PathLike, atomic_open, safe_is_file
 
 __all__ = [
     "TrainingTuple", "EvaluationRun", "EvaluationSets", "UnsafePickleError", "safe_load_pickle",
@@ -184,6 +185,28 @@ def _safe_codecs_encode(text: Any, encoding: str = "utf-8", errors: str = "stric
     return text.encode("latin-1", errors="strict")
 
 
+def _no_size_argument(kind: type) -> Any:
+    """``bytes`` / ``bytearray`` as pickles call them (from data), never ``bytes(10**12)``: a size
+    argument would allocate that many zero bytes."""
+    def build(*args: Any) -> Any:
+        if args and isinstance(args[0], int):
+            raise pickle.UnpicklingError(f"{kind.__name__}() of a size is refused (allocates memory)")
+        return kind(*args)
+
+    return _Sealed(build)
+
+
+def _small_reconstruct(reconstruct: Any) -> Any:
+    """numpy's ``_reconstruct`` as its pickles call it: an ndarray of shape (0,) whose data comes
+    from ``__setstate__`` (checked against the shape there); a large shape would allocate."""
+    def build(subtype: Any, shape: Any, dtype: Any) -> Any:
+        if subtype is not np.ndarray or tuple(shape) not in ((0,), ()):
+            raise pickle.UnpicklingError("numpy _reconstruct is allowed only for an empty ndarray")
+        return reconstruct(subtype, shape, dtype)
+
+    return _Sealed(build)
+
+
 def _numpy_globals() -> dict[tuple[str, str], Any]:
     try:
         from numpy._core import multiarray as _ma  # numpy >= 2
@@ -193,7 +216,7 @@ def _numpy_globals() -> dict[tuple[str, str], Any]:
         from numpy.core import numeric as _num  # type: ignore[no-redef]
     table: dict[tuple[str, str], Any] = {("numpy", "ndarray"): np.ndarray, ("numpy", "dtype"): np.dtype}
     for module in ("numpy.core.multiarray", "numpy._core.multiarray"):
-        table[(module, "_reconstruct")] = _ma._reconstruct
+        table[(module, "_reconstruct")] = _small_reconstruct(_ma._reconstruct)
         table[(module, "scalar")] = _ma.scalar
     for module in ("numpy.core.numeric", "numpy._core.numeric"):
         table[(module, "_frombuffer")] = _Sealed(_num._frombuffer)
@@ -220,6 +243,8 @@ def _allowed() -> dict[tuple[str, str], Any]:
 
         for name in _BUILTIN_CONTAINERS:
             table[("builtins", name)] = getattr(builtins, name)
+        for kind in (bytes, bytearray):
+            table[("builtins", kind.__name__)] = _no_size_argument(kind)
         table[("collections", "OrderedDict")] = collections.OrderedDict
         table[("copyreg", "_reconstructor")] = _Sealed(_safe_reconstructor)
         table[("builtins", "object")] = object  # only meaningful as _reconstructor's base
@@ -264,8 +289,11 @@ def safe_load_pickle(path: PathLike) -> Any:
     if not p.is_file():
         raise DataError(f"{p}: pickle file not found")
     try:
+        # read from memory: a length field of 10^12 then asks io.BytesIO for at most what the file
+        # holds, where a file object's read(n) would allocate n bytes first
         with open(p, "rb") as handle:
-            return _AllowListUnpickler(handle, str(p)).load()
+            data = handle.read()
+        return _AllowListUnpickler(io.BytesIO(data), str(p)).load()
     except UnsafePickleError:
         raise
     except DataError:
@@ -315,19 +343,19 @@ class PathResolver:
         absolute, parts = _split_stored(stored)
         if not parts:
             raise DataError(f"{self.source}: {what}: empty path {stored!r}")
-        if absolute and Path(stored).is_file():
+        if absolute and safe_is_file(Path(stored)):
             return stored
         candidates: list[Path] = [] if absolute else [self.root.joinpath(*parts)]
         for prefix, strip in self._strip_cache.items():  # the prefix that worked for earlier paths
             if parts[: len(prefix)] == prefix and strip < len(parts):
                 candidates.append(self.root.joinpath(*parts[strip:]))
         for candidate in candidates:
-            if candidate.is_file():
+            if safe_is_file(candidate):
                 return str(candidate)
         first = 0 if not absolute else 1
         for strip in range(first, len(parts)):
             candidate = self.root.joinpath(*parts[strip:])
-            if candidate.is_file():
+            if safe_is_file(candidate):
                 if strip > 0:
                     self._strip_cache[parts[:strip]] = strip
                 return str(candidate)
@@ -372,7 +400,7 @@ def _index_array(value: Any, n: int, source: str, what: str) -> np.ndarray:
     if arr.dtype == object:
         try:
             arr = arr.astype(np.int64)
-        except (TypeError, ValueError) as exc:
+        except (TypeError, ValueError, OverflowError) as exc:
             raise DataError(f"{source}: {what}: expected integer indices") from exc
     if arr.ndim != 1 or arr.dtype.kind not in "iu":
         raise DataError(f"{source}: {what}: expected a 1-d list of integer indices, got "
@@ -386,14 +414,27 @@ def _index_array(value: Any, n: int, source: str, what: str) -> np.ndarray:
 def _number(value: Any, source: str, what: str) -> float:
     try:
         out = float(value)
-    except (TypeError, ValueError) as exc:
-        raise DataError(f"{source}: {what}: expected a number, got {value!r}") from exc
+    except (TypeError, ValueError, OverflowError) as exc:
+        raise DataError(f"{source}: {what}: expected a number, got {_short(value)}") from None
     return out
+
+
+def _integer(value: Any, source: str, what: str) -> int:
+    """An integer field (a float of integral value is accepted, as Python 2 pickles store them)."""
+    number = _number(value, source, what)
+    if not np.isfinite(number) or number != int(number):
+        raise DataError(f"{source}: {what}: expected an integer, got {_short(value)}")
+    return int(value) if isinstance(value, (int, np.integer)) else int(number)
+
+
+def _short(value: Any, limit: int = 60) -> str:
+    text = repr(value)
+    return text if len(text) <= limit else text[:limit] + "..."
 
 
 def _timestamp_from_path(path: str) -> int:
     stem = PurePosixPath(str(path).replace("\\", "/")).stem
-    return int(stem) if stem.isdigit() else -1
+    return int(stem) if stem.isascii() and stem.isdigit() else -1
 
 
 def _sorted_entries(data: Any, source: str) -> list[tuple[int, Any]]:
@@ -438,7 +479,7 @@ def load_training_tuples(pickle_path: PathLike, root: Optional[PathLike] = None,
             if missing:
                 raise DataError(f"{source}: {where}: TrainingTuple lacks fields {missing}")
             stored_id = state.get("id", key)
-            if int(stored_id) != key:
+            if _integer(stored_id, source, f"{where} field 'id'") != key:
                 raise DataError(f"{source}: {where}: TrainingTuple id {stored_id} differs from its key {key}")
             stored_path = state["rel_scan_filepath"]
             positives = _index_array(state["positives"], n, source, f"{where} field 'positives'")
@@ -455,7 +496,8 @@ def load_training_tuples(pickle_path: PathLike, root: Optional[PathLike] = None,
                     raise DataError(f"{source}: {where} field 'position': expected [northing, easting], "
                                     f"got shape {position.shape}")
             ts_raw = state.get("timestamp")
-            timestamp = int(ts_raw) if ts_raw is not None else _timestamp_from_path(str(stored_path))
+            timestamp = (_integer(ts_raw, source, f"{where} field 'timestamp'") if ts_raw is not None
+                         else _timestamp_from_path(str(stored_path)))
         elif isinstance(entry, dict):
             if "query" not in entry or "positives" not in entry:
                 raise DataError(f"{source}: {where}: expected keys 'query' and 'positives', "
@@ -477,7 +519,7 @@ def load_training_tuples(pickle_path: PathLike, root: Optional[PathLike] = None,
             else:
                 position = np.full(2, np.nan)
             if entry.get("timestamp") is not None:
-                timestamp = int(_number(entry["timestamp"], source, f"{where} field 'timestamp'"))
+                timestamp = _integer(entry["timestamp"], source, f"{where} field 'timestamp'")
             else:
                 timestamp = _timestamp_from_path(str(stored_path))
         else:
@@ -565,7 +607,7 @@ def _parse_run(run: Any, source: str, where: str, resolver: PathResolver, own_in
             neighbours.append(found)
     if timestamps and all(t is not None for t in timestamps):
         values = [_number(t, source, f"{where} field 'timestamp'") for t in timestamps]
-        if all(isinstance(t, (int, np.integer)) for t in timestamps):
+        if all(isinstance(t, (int, np.integer)) and -2**63 <= int(t) < 2**63 for t in timestamps):
             ts_arr: Optional[np.ndarray] = np.asarray([int(t) for t in timestamps], dtype=np.int64)
         else:
             ts_arr = np.asarray(values, dtype=np.float64)

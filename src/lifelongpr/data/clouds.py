@@ -60,6 +60,7 @@ MULRAN_RESCALE = 1000.0 / 25.0
 SUPPORTED_EXTENSIONS = (".bin", ".npy", ".ply", ".pcd", ".las", ".laz")
 
 _BIN_DTYPE = np.dtype("<f8")
+_FLOAT32_MAX = float(np.finfo(np.float32).max)
 
 
 # --------------------------------------------------------------------------------------------
@@ -86,10 +87,21 @@ def atomic_open(path: PathLike, mode: str = "wb") -> Iterator[IO]:
             handle.flush()
             os.fsync(handle.fileno())
         os.replace(tmp_name, target)
-    except BaseException:
+    except BaseException as exc:
         with contextlib.suppress(OSError):
             os.unlink(tmp_name)
+        if isinstance(exc, OSError) and exc.filename is None:  # name the file in the message
+            raise OSError(exc.errno, exc.strerror, str(target)) from exc
         raise
+
+
+def safe_is_file(path: PathLike) -> bool:
+    """``Path.is_file()`` answering False, not OSError, for a name the OS cannot look up (too
+    long, a NUL byte): a path read from a damaged file is then reported as not found."""
+    try:
+        return Path(path).is_file()
+    except (OSError, ValueError):
+        return False
 
 
 def atomic_write_bytes(path: PathLike, data: bytes) -> None:
@@ -131,6 +143,9 @@ def _validate(points: np.ndarray, path: PathLike, expected_points: Optional[int]
                 f"{path}: {bad} of {len(points)} points have NaN or infinite coordinates "
                 f"(first at point {first}); expected finite x, y, z")
         points = points[finite]
+    if points.size and float(np.max(np.abs(points))) > _FLOAT32_MAX:
+        raise DataError(f"{path}: coordinates up to {float(np.max(np.abs(points))):.3g}; expected values "
+                        f"a float32 holds (below {_FLOAT32_MAX:.3g}): a damaged file?")
     if expected_points is not None and len(points) != int(expected_points):
         raise DataError(f"{path}: expected {int(expected_points)} points, got {len(points)}")
     if len(points) < min_points:
@@ -157,19 +172,71 @@ def _read_bin(path: Path) -> np.ndarray:
 
 
 def _read_npy(path: Path) -> np.ndarray:
-    try:
-        data = np.load(path, allow_pickle=False)
-    except ValueError as exc:  # object arrays need pickle: refused
-        raise DataError(f"{path}: not a plain numeric .npy array ({exc})") from exc
-    except (OSError, EOFError) as exc:
-        raise DataError(f"{path}: cannot read .npy file ({exc})") from exc
-    if not isinstance(data, np.ndarray):
-        raise DataError(f"{path}: expected a single array in the .npy file, got {type(data).__name__}")
-    if data.dtype.kind not in "fiu":
-        raise DataError(f"{path}: expected a numeric array, got dtype {data.dtype}")
-    if data.ndim != 2 or data.shape[1] not in (3, 4):
-        raise DataError(f"{path}: expected an array of shape (N, 3) or (N, 4), got {data.shape}")
+    # The header is parsed here (not by np.load) so that a damaged one is our error and a header
+    # declaring more values than the file holds is refused before anything is allocated.
+    from numpy.lib import format as npy_format
+
+    size = path.stat().st_size
+    with open(path, "rb") as handle:
+        try:
+            version = npy_format.read_magic(handle)
+            if version == (1, 0):
+                shape, fortran, dtype = npy_format.read_array_header_1_0(handle)
+            elif version == (2, 0):
+                shape, fortran, dtype = npy_format.read_array_header_2_0(handle)
+            else:
+                raise ValueError(f"format version {version} (this reader knows 1.0 and 2.0)")
+        except Exception as exc:  # ValueError, SyntaxError, tokenize.TokenError, ... on bad bytes
+            raise DataError(f"{path}: not a valid .npy file: its header cannot be read "
+                            f"({type(exc).__name__}: {exc})") from None
+        if dtype.hasobject or dtype.kind not in "fiu" or dtype.fields is not None or dtype.shape:
+            raise DataError(f"{path}: expected a plain numeric array, got dtype {dtype}")
+        if len(shape) != 2 or shape[1] not in (3, 4):
+            raise DataError(f"{path}: expected an array of shape (N, 3) or (N, 4), got {shape}")
+        count = int(shape[0]) * int(shape[1])
+        available = size - handle.tell()
+        if count * dtype.itemsize != available:
+            raise DataError(f"{path}: the header declares {shape} {dtype} values "
+                            f"({count * dtype.itemsize} bytes), the file holds {available} bytes after it")
+        data = np.fromfile(handle, dtype=dtype, count=count)
+    data = data.reshape(shape, order="F" if fortran else "C")
     return data[:, :3]
+
+
+_PLY_SIZES = {"char": 1, "uchar": 1, "int8": 1, "uint8": 1, "short": 2, "ushort": 2, "int16": 2,
+              "uint16": 2, "int": 4, "uint": 4, "int32": 4, "uint32": 4, "float": 4, "float32": 4,
+              "double": 8, "float64": 8}
+_HEADER_LIMIT = 1 << 16  # bytes: a longer text header is not a point-cloud header
+
+
+def _check_ply_header(path: Path) -> None:
+    """Refuse a PLY header whose element counts need more bytes than the file holds, before
+    ``plyfile`` allocates arrays of the declared size."""
+    with open(path, "rb") as handle:
+        head = handle.read(_HEADER_LIMIT)
+    end = head.find(b"end_header")
+    if not head.startswith(b"ply") or end < 0:
+        raise DataError(f"{path}: not a PLY file: expected 'ply' and an 'end_header' line in the first "
+                        f"{_HEADER_LIMIT} bytes")
+    body = path.stat().st_size - (head.find(b"\n", end) + 1)
+    binary, needed, elements = False, 0, []
+    for raw_line in head[:end].decode("ascii", errors="replace").splitlines():
+        words = raw_line.split()
+        if words[:1] == ["format"]:
+            binary = len(words) > 1 and words[1].startswith("binary")
+        elif words[:1] == ["element"]:
+            if len(words) != 3 or not words[2].isdigit():
+                raise DataError(f"{path}: malformed PLY line {raw_line.strip()!r}; expected "
+                                f"'element NAME COUNT'")
+            elements.append([int(words[2]), 0])
+        elif words[:1] == ["property"] and elements:
+            # the fewest bytes one value takes: its size in binary, a digit and a separator in ascii
+            kind = words[2] if len(words) > 2 and words[1] == "list" else (words[1] if len(words) > 1 else "")
+            elements[-1][1] += _PLY_SIZES.get(kind, 1) if binary else 2
+    needed = sum(count * max(row, 1) for count, row in elements)
+    if needed > max(body, 0) + 1:
+        raise DataError(f"{path}: the PLY header declares {', '.join(str(c) for c, _ in elements)} "
+                        f"element(s), which need at least {needed} bytes; the file holds {body}")
 
 
 def _read_ply(path: Path) -> np.ndarray:
@@ -177,6 +244,7 @@ def _read_ply(path: Path) -> np.ndarray:
         from plyfile import PlyData
     except ImportError as exc:  # pragma: no cover - plyfile is a dependency
         raise DataError(f"{path}: reading .ply files needs the 'plyfile' package") from exc
+    _check_ply_header(path)
     try:
         ply = PlyData.read(str(path))
     except Exception as exc:  # plyfile raises several exception types on malformed files
@@ -189,11 +257,17 @@ def _read_ply(path: Path) -> np.ndarray:
     missing = [axis for axis in "xyz" if axis not in names]
     if missing:
         raise DataError(f"{path}: the 'vertex' element lacks properties {missing}; expected x, y, z")
-    return np.stack([np.asarray(vertex[axis], dtype=np.float64) for axis in "xyz"], axis=1)
+    try:
+        return np.stack([np.asarray(vertex[axis], dtype=np.float64) for axis in "xyz"], axis=1)
+    except (TypeError, ValueError) as exc:  # x, y or z declared as a list property
+        raise DataError(f"{path}: vertex x, y, z must be scalar numeric properties ({exc})") from None
 
 
 _PCD_TYPES = {("F", 4): "f4", ("F", 8): "f8", ("I", 1): "i1", ("I", 2): "i2", ("I", 4): "i4",
               ("I", 8): "i8", ("U", 1): "u1", ("U", 2): "u2", ("U", 4): "u4", ("U", 8): "u8"}
+
+
+_PCD_MAX_COUNT = 1 << 16  # values per field: PCL's longest descriptors have a few hundred
 
 
 def _read_pcd(path: Path) -> np.ndarray:
@@ -238,6 +312,9 @@ def _read_pcd(path: Path) -> np.ndarray:
             n_points = int(header["WIDTH"][0]) * int(header.get("HEIGHT", ["1"])[0])
     except (ValueError, KeyError, IndexError) as exc:
         raise DataError(f"{path}: malformed PCD header (SIZE/COUNT/POINTS/WIDTH): {exc}") from exc
+    if n_points < 0 or any(not 1 <= c <= _PCD_MAX_COUNT for c in counts_i):
+        raise DataError(f"{path}: malformed PCD header: expected POINTS >= 0 and every COUNT in "
+                        f"1..{_PCD_MAX_COUNT}, got POINTS {n_points} and COUNT {counts_i}")
     columns = {}  # field name -> column index in a flattened (ascii) row
     col = 0
     dtype_fields = []
@@ -275,11 +352,34 @@ def _read_pcd(path: Path) -> np.ndarray:
     raise DataError(f"{path}: unsupported PCD DATA {data_kind!r}; expected 'ascii' or 'binary'")
 
 
+def _check_las_header(path: Path) -> None:
+    """Refuse an uncompressed LAS file whose header declares more point records than it holds,
+    before ``laspy`` allocates them (public header layout of the ASPRS LAS 1.0-1.4 specification)."""
+    import struct
+
+    size = path.stat().st_size
+    with open(path, "rb") as handle:
+        head = handle.read(375)
+    if len(head) < 227 or head[:4] != b"LASF":
+        raise DataError(f"{path}: not a LAS file: expected the 'LASF' signature and a 227-byte header")
+    minor = head[25]
+    offset, = struct.unpack_from("<I", head, 96)
+    record, = struct.unpack_from("<H", head, 105)
+    count, = struct.unpack_from("<I", head, 107)
+    if minor >= 4 and len(head) >= 255:
+        count = max(count, struct.unpack_from("<Q", head, 247)[0])
+    if offset > size or count * record > size - offset:
+        raise DataError(f"{path}: the LAS header declares {count} points of {record} bytes from byte "
+                        f"{offset}; the file holds {size} bytes")
+
+
 def _read_las(path: Path) -> np.ndarray:
     try:
         import laspy
     except ImportError as exc:  # pragma: no cover - laspy is a dependency
         raise DataError(f"{path}: reading .las/.laz files needs the 'laspy' package") from exc
+    if path.suffix.lower() == ".las":
+        _check_las_header(path)
     try:
         las = laspy.read(str(path))
     except Exception as exc:  # laspy raises LaspyException and friends

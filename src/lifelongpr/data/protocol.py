@@ -15,6 +15,7 @@ from pathlib import Path
 
 from ..config import from_dict, read_yaml, resolve_config_file
 from ..errors import ConfigError
+from .clouds import safe_is_file
 
 EVALUATION_MODES = ("multi-session", "single-session")
 
@@ -171,7 +172,7 @@ def check_protocol_data(protocol: Protocol, environments: list[str] | None = Non
         if environments is not None and env.name not in environments:
             continue
         missing = [p for p in [env.train] + [e.database for e in env.evaluation]
-                   + [e.query for e in env.evaluation if e.query is not None] if not p.is_file()]
+                   + [e.query for e in env.evaluation if e.query is not None] if not safe_is_file(p)]
         if missing:
             raise ConfigError(
                 f"protocol {protocol.name}, environment {env.name}: missing data file {missing[0]} "
