@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 from lifelongpr.cli import main
-from lifelongpr.engine.lock import RunDirectoryBusy, RunDirectoryLock
+from lifelongpr.lock import RunDirectoryBusy, RunDirectoryLock
 
 FAST = ["train.epochs=1", "train.batch_size=8", "train.batch_size_limit=8", "train.batches_per_epoch=1",
         "memory.k_total=8"]
@@ -34,7 +34,7 @@ def _snapshot(folder: Path):
 
 def _hold(folder: Path) -> subprocess.Popen:
     """A child process holding ``folder``'s lock until it is killed."""
-    code = ("import sys, time\nfrom lifelongpr.engine.lock import RunDirectoryLock\n"
+    code = ("import sys, time\nfrom lifelongpr.lock import RunDirectoryLock\n"
             "RunDirectoryLock(sys.argv[1]).acquire()\nprint('held', flush=True)\ntime.sleep(120)\n")
     proc = subprocess.Popen([sys.executable, "-c", code, str(folder)], stdout=subprocess.PIPE, text=True,
                             env=dict(os.environ))

@@ -8,7 +8,9 @@ runs, so ``lifelongpr metrics`` does not pay for importing torch.
 from __future__ import annotations
 
 import argparse
+import errno
 import importlib
+import shlex
 import sys
 
 from .errors import LifelongPRError
@@ -91,15 +93,29 @@ def main(argv: list[str] | None = None) -> int:
     allow_bars(not quiet)
     try:
         return int(module.run(args) or 0)
-    except LifelongPRError as exc:
-        print(f"lifelongpr {name}: error: {exc}", file=sys.stderr)
+    except (LifelongPRError, FileNotFoundError) as exc:
+        # one line, whatever the message quotes (a YAML parser's excerpt, a path with a newline)
+        print(f"lifelongpr {name}: error: {' '.join(str(exc).split())}", file=sys.stderr)
         return 2
-    except FileNotFoundError as exc:
-        print(f"lifelongpr {name}: error: {exc}", file=sys.stderr)
-        return 2
+    except OSError as exc:
+        if exc.errno not in (errno.ENOSPC, errno.EDQUOT):
+            raise
+        # every file the package writes is replaced atomically: what was there before is intact
+        print(f"lifelongpr {name}: error: no space left on the device writing "
+              f"{exc.filename or 'a file'}; the files written before (checkpoint, results) are "
+              f"intact: free some space and run the same command again to continue", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print(f"lifelongpr {name}: interrupted", file=sys.stderr)
         return 130
+    except Exception as exc:
+        from .engine.signals import RunInterrupted
+
+        if not isinstance(exc, RunInterrupted):
+            raise
+        print(f"lifelongpr {name}: {exc}; the checkpoint written last is complete: run the same "
+              f"command again to resume ({shlex.join(['lifelongpr'] + argv)})", file=sys.stderr)
+        return 128 + exc.signum
 
 
 if __name__ == "__main__":

@@ -53,7 +53,7 @@ def _settings(args) -> dict:
 def run(args) -> int:
     from ..data import synth
     from ..data.synth.domains import get_protocol, get_scale
-    from ..engine.lock import hold_run_directory
+    from ..lock import hold_run_directory
     from ..engine.runner import LifelongRun, check_run_config
     from ..errors import ConfigError
     from ..evaluation.report import write_report

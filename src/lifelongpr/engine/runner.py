@@ -13,6 +13,7 @@ import dataclasses
 import json
 import logging
 import os
+import sys
 import time
 from pathlib import Path
 from typing import Sequence
@@ -25,12 +26,13 @@ from ..data.protocol import Protocol, check_protocol_data, load_protocol
 from ..errors import CheckpointError, ConfigError, DataError
 from ..jsonfile import read_json_object
 from ..progress import progress_bar
-from .checkpoint import load_checkpoint, save_checkpoint
+from .checkpoint import load_checkpoint, load_checkpoint_with_fallback, previous_path, save_checkpoint
 from .devices import resolve_device, resolve_precision, set_deterministic
 from .distributed import DistributedContext
-from .lock import hold_run_directory
+from ..lock import hold_run_directory, remove_stale_temporaries
 from .plan import plan_summary, training_plan
-from .trainer import Trainer, derive_seed
+from .signals import interruptible
+from .trainer import Trainer, TrainingDiverged, derive_seed
 
 log = logging.getLogger(__name__)
 
@@ -162,9 +164,9 @@ def load_results(path: Path) -> dict:
 
 
 def write_json_atomic(path: Path, data) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(data, indent=2, default=_json_default))
-    os.replace(tmp, path)
+    from ..data.clouds import atomic_write_bytes
+
+    atomic_write_bytes(path, json.dumps(data, indent=2, default=_json_default).encode("utf-8"))
 
 
 def check_run_config(cfg: RunConfig, stages: int, strategy=None, device: torch.device | None = None):
@@ -217,7 +219,7 @@ class LifelongRun:
             # a damaged results.json is refused by name rather than silently trained over
             if read_json_object(results).get("status") == "finished":
                 return "finished"
-        if (self.out / CHECKPOINT_FILE).is_file():
+        if (self.out / CHECKPOINT_FILE).is_file() or previous_path(self.out / CHECKPOINT_FILE).is_file():
             return "unfinished"
         return "new"
 
@@ -250,12 +252,13 @@ class LifelongRun:
         model = self.validate(status)
         # only the writing rank (rank 0 under torchrun) holds the directory
         lock = hold_run_directory(self.out) if self.dist.is_main else contextlib.nullcontext()
-        with lock:
+        with lock, interruptible():
             # checked again under the lock: another process may have written the directory since
             status = self._check_status(resume)
             if status == "finished":
                 return self._finished_results()
             if self.dist.is_main:
+                remove_stale_temporaries(self.out)  # what a killed predecessor was writing
                 write_json_atomic(self.out / "config.json",
                                   {"config": self.config_dict, "environments": self.protocol.names,
                                    "protocol": self.protocol.to_dict()})
@@ -263,10 +266,18 @@ class LifelongRun:
             if self.cfg.threads > 0:
                 torch.set_num_threads(self.cfg.threads)
             set_deterministic(self.device, self.cfg.deterministic)
-            state = load_checkpoint(self.out / CHECKPOINT_FILE) if status == "unfinished" else None
+            state = self._load_state() if status == "unfinished" else None
             if self.progress:
                 log.info("%s", plan_summary(self.plan))
             return self._run(state, model)
+
+    def _load_state(self) -> dict:
+        """The checkpoint to continue from; a damaged newest one gives way to the one before it."""
+        state, used, problem = load_checkpoint_with_fallback(self.out / CHECKPOINT_FILE)
+        if problem is not None:
+            print(f"lifelongpr: warning: {problem}; continuing from the previous checkpoint {used} "
+                  f"(one epoch earlier)", file=sys.stderr)
+        return state
 
     def _check_status(self, resume: bool | None) -> str:
         self.check_same_config()
@@ -393,8 +404,15 @@ class LifelongRun:
                                matrix=matrix, stages=stages, memory=memory,
                                stage_start=stage_start_state)
 
-                trainer.run_phase(ctx, self.strategy, phase, phase_index, sources, phase_state,
-                                  on_epoch_end=checkpoint)
+                try:
+                    trainer.run_phase(ctx, self.strategy, phase, phase_index, sources, phase_state,
+                                      on_epoch_end=checkpoint)
+                except TrainingDiverged as exc:
+                    kept = self.out / CHECKPOINT_FILE
+                    raise TrainingDiverged(
+                        f"{exc}; the last good checkpoint {kept} is kept"
+                        + ("" if kept.is_file() else " (none was written yet)")
+                        + ": lower train.lr (or set train.grad_clip) and run again") from None
                 phase_index += 1
                 phase_state = None
             train_seconds = time.perf_counter() - started
@@ -479,8 +497,10 @@ class LifelongRun:
             "config": self.config_dict,
         }
         if self.dist.is_main:
+            from ..data.clouds import atomic_write_bytes
+
             write_json_atomic(self.out / RESULTS_FILE, results)
-            (self.out / "results.md").write_text(results_markdown(results))
+            atomic_write_bytes(self.out / "results.md", results_markdown(results).encode("utf-8"))
         self.dist.barrier()  # no rank leaves before the results are written
         return results
 
@@ -541,7 +561,7 @@ class LifelongRun:
     def _save(self, *, stage, phase, phase_state, model, matrix, stages, memory, stage_start) -> None:
         if not self.dist.is_main:
             return
-        save_checkpoint(self.out / CHECKPOINT_FILE, {
+        save_checkpoint(self.out / CHECKPOINT_FILE, keep_previous=True, state={
             "stage": stage, "phase": phase, "phase_state": phase_state,
             "model": model.state_dict() if phase_state is not None else None,
             "stage_start_model": stage_start if phase_state is not None else

@@ -18,12 +18,17 @@ import numpy as np
 import torch
 
 from ..config import TrainConfig
+from ..errors import LifelongPRError
 from ..progress import bars_drawn, progress_bar
 from ..strategies.base import Phase, StageContext, Strategy
 from .devices import autocast, loader_settings
 from .distributed import DistributedContext, split_batches
 
 log = logging.getLogger(__name__)
+
+
+class TrainingDiverged(LifelongPRError):
+    """A batch's loss was NaN or infinite: the phase stops, naming the stage, epoch and batch."""
 
 
 def derive_seed(*parts: int) -> int:
@@ -174,7 +179,7 @@ class Trainer:
             batches = progress_bar(items, enabled=self.progress, total=len(epoch_batches), leave=False,
                                    desc=f"stage {ctx.stage + 1} {ctx.env} {phase.name} "
                                         f"epoch {epoch + 1}/{phase.epochs}")
-            for pair_items in batches:
+            for batch_index, pair_items in enumerate(batches):
                 batch = training_set.collate(pair_items)
                 if pin:
                     batch.clouds = batch.clouds.pin_memory()
@@ -185,8 +190,9 @@ class Trainer:
                 with autocast(ctx.precision, ctx.device), split_batches(self.dist):
                     loss, stats = strategy.batch_loss(ctx, phase, batch, epoch)
                 if not torch.isfinite(loss):
-                    raise FloatingPointError(f"stage {ctx.stage} {phase.name} epoch {epoch + 1}: "
-                                             f"loss is {float(loss)}")
+                    raise TrainingDiverged(
+                        f"stage {ctx.stage + 1} ({ctx.env}), phase {phase.name!r}, epoch {epoch + 1}, "
+                        f"batch {batch_index + 1}: the loss is {float(loss.detach())}; training stopped")
                 if loss.requires_grad:
                     loss.backward()
                     self.dist.sum_gradients(params)

@@ -18,6 +18,7 @@ pickles are rewritten at the end.
 
 from __future__ import annotations
 
+import contextlib
 import io
 import json
 import math
@@ -29,6 +30,7 @@ from typing import Optional
 import numpy as np
 
 from ...errors import ConfigError
+from ...lock import hold_run_directory, remove_stale_temporaries
 from . import recipes
 from .domains import DOMAINS, DomainSpec, get_domain, get_protocol, get_scale, train_submaps_per_run
 from .raycast import make_caster, trace
@@ -407,6 +409,17 @@ def generate_domain(name: str, out, scale="tiny", seed: int = 0, *, caster: str 
     _check_out(out)
     _check_caster(caster)
     _check_manifest(root, _manifest(plan))
+    with contextlib.ExitStack() as held:
+        if _bar is None:  # (generate_protocol holds the folder for all its domains)
+            held.enter_context(hold_run_directory(out))
+        # what a killed predecessor was writing when it died (safe: no one else writes here now)
+        remove_stale_temporaries(root, recursive=True)
+        return _generate_domain(plan, name, out, root, seed, caster, preview, write_protocol_file, _bar,
+                                progress)
+
+
+def _generate_domain(plan, name, out, root, seed, caster, preview, write_protocol_file, _bar,
+                     progress) -> dict:
     _write_manifest(root, _manifest(plan))
     ext = plan.spec.extension
     total = sum(len(r.s) for r in plan.runs)
@@ -467,6 +480,11 @@ def generate_protocol(name: str, out, scale="small", seed: int = 0, *, caster: s
         runs_test = (sizes["single_runs"] * sizes["single_submaps"] if spec.mode == "single-session"
                      else sizes["test_runs"] * sizes["test_submaps"] * max(1, len(spec.test_areas)))
         plans_total += runs_train + runs_test
+    with hold_run_directory(out):
+        return _generate_protocol(name, out, domains, sizes, seed, caster, preview, progress, plans_total)
+
+
+def _generate_protocol(name, out, domains, sizes, seed, caster, preview, progress, plans_total) -> dict:
     bar = _progress(plans_total, name, progress)
     summaries = []
     try:

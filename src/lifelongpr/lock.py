@@ -12,7 +12,7 @@ import os
 from pathlib import Path
 from typing import Iterator
 
-from ..errors import LifelongPRError
+from .errors import LifelongPRError
 
 LOCK_FILE = ".lock"
 
@@ -76,6 +76,23 @@ def hold_run_directory(directory: str | Path) -> Iterator[RunDirectoryLock]:
         yield lock
     finally:
         lock.release()
+
+
+def remove_stale_temporaries(folder: str | Path, recursive: bool = False) -> int:
+    """Delete the ``.NAME.XXXX.tmp`` files that atomic writers of a killed process left behind.
+
+    Only safe while holding ``folder``'s lock (no live writer can own them). Returns how many.
+    """
+    folder = Path(folder)
+    if not folder.is_dir():
+        return 0
+    removed = 0
+    for path in (folder.rglob(".*.tmp") if recursive else folder.glob(".*.tmp")):
+        if path.is_file():
+            with contextlib.suppress(OSError):
+                path.unlink()
+                removed += 1
+    return removed
 
 
 def is_writer_rank() -> bool:

@@ -1,0 +1,64 @@
+"""SIGINT and SIGTERM during a run: stop at once, but never in the middle of writing a file.
+
+While :func:`interruptible` is active, the two signals raise :class:`RunInterrupted` in the main
+thread. Inside a :func:`critical_section` (a checkpoint being written and renamed into place) the
+signal is only recorded and raised when the section ends, so the file being written is finished
+first. What was trained since the last checkpoint is lost; what was written is not.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import signal
+import threading
+from typing import Iterator
+
+
+class RunInterrupted(Exception):
+    """A run stopped by SIGINT or SIGTERM (not an error in the input: no LifelongPRError)."""
+
+    def __init__(self, signum: int) -> None:
+        self.signum = signum
+        self.signal_name = signal.Signals(signum).name
+        super().__init__(f"interrupted by {self.signal_name}")
+
+
+_state = {"depth": 0, "pending": None, "active": 0}
+
+
+def _handler(signum, frame) -> None:
+    if _state["depth"] > 0:
+        _state["pending"] = signum
+        return
+    raise RunInterrupted(signum)
+
+
+@contextlib.contextmanager
+def critical_section() -> Iterator[None]:
+    """Hold SIGINT/SIGTERM back until the block ends (then raise the one that arrived)."""
+    _state["depth"] += 1
+    try:
+        yield
+    finally:
+        _state["depth"] -= 1
+        if _state["depth"] == 0 and _state["pending"] is not None and _state["active"]:
+            signum, _state["pending"] = _state["pending"], None
+            raise RunInterrupted(signum)
+
+
+@contextlib.contextmanager
+def interruptible() -> Iterator[None]:
+    """Turn SIGINT/SIGTERM into :class:`RunInterrupted` for the block (main thread only; elsewhere,
+    and in nested use, the handlers already in place are kept)."""
+    if threading.current_thread() is not threading.main_thread() or _state["active"]:
+        yield
+        return
+    previous = {sig: signal.signal(sig, _handler) for sig in (signal.SIGINT, signal.SIGTERM)}
+    _state["active"] = 1
+    try:
+        yield
+    finally:
+        _state["active"] = 0
+        _state["pending"] = None
+        for sig, old in previous.items():
+            signal.signal(sig, old)
