@@ -436,3 +436,36 @@ def test_a_pickle_asking_for_a_terabyte_is_refused_before_allocating(seeds):
         finally:
             tracemalloc.stop()
         assert peak < 16 * 2 ** 20, f"{name}: {peak} bytes allocated before refusing"
+
+
+# -- what the fuzzing found, kept as plain regressions ----------------------------------------
+
+def test_the_inputs_named_in_the_issue_and_found_by_fuzzing_are_refused(seeds, tmp_path):
+    from lifelongpr.config import load_config
+    from lifelongpr.data.clouds import read_cloud
+    from lifelongpr.data.protocol import load_protocol
+    from lifelongpr.errors import ConfigError, DataError
+
+    npy = tmp_path / "damaged.npy"  # a damaged header used to raise tokenize.TokenError
+    npy.write_bytes((seeds / "cloud.npy").read_bytes().replace(b"'shape': (64, 4)", b"'shape': (64, 4"))
+    with pytest.raises(DataError, match="damaged.npy"):
+        read_cloud(npy)
+    protocol = tmp_path / "latin1.yaml"  # not UTF-8: used to raise UnicodeDecodeError
+    protocol.write_bytes((seeds / "protocol.yaml").read_bytes().replace(b"fuzz", "f\u00fczz".encode("latin-1")))
+    with pytest.raises(ConfigError, match="latin1.yaml: not UTF-8"):
+        load_protocol(protocol)
+    config = tmp_path / "config.yaml"  # a section given as a string: used to raise AttributeError
+    config.write_text("seed: 3\nmodel: b\n")
+    with pytest.raises(ConfigError, match="model"):
+        load_config(config)
+    bomb = tmp_path / "bomb.yaml"  # nested aliases: 10^9 values once expanded
+    bomb.write_text("a: &a [x, x, x, x, x, x, x, x, x, x]\n"
+                    + "".join(f"{c}: &{c} [{', '.join(['*' + p] * 10)}]\n"
+                              for p, c in zip("abcdefgh", "bcdefghi")))
+    with pytest.raises(ConfigError, match="aliases"):
+        load_config(bomb)
+    floats = tmp_path / "big.bin"  # float64 values beyond float32 used to come back as inf
+    values = np.full((4, 3), 1e300)
+    floats.write_bytes(values.tobytes())
+    with pytest.raises(DataError, match="float32"):
+        read_cloud(floats)

@@ -370,13 +370,20 @@ def shipped_defaults(data: Mapping[str, Any]) -> dict:
     silently train another method.
     """
     layers: dict = {}
-    backbone = (data.get("model") or {}).get("backbone", ModelConfig().backbone)
-    method = (data.get("method") or {}).get("name", "ft")
+    # (a section of the wrong type is reported, naming its key, when the dataclasses are built)
+    model_section, method_section = data.get("model"), data.get("method")
+    backbone = (model_section.get("backbone", ModelConfig().backbone) if isinstance(model_section, Mapping)
+                else ModelConfig().backbone)
+    method = method_section.get("name", "ft") if isinstance(method_section, Mapping) else "ft"
     for name, kind in ((backbone, "backbones"), (method, "methods")):
         if not isinstance(name, str):
             continue  # a wrong type is reported, naming its key, when the dataclasses are built
         shipped = PACKAGE_CONFIG_DIR / kind / f"{name}.yaml"
-        if shipped.is_file():
+        try:
+            found = "/" not in name and "\\" not in name and shipped.is_file()
+        except (OSError, ValueError):  # a name too long for a file name, a NUL byte
+            found = False
+        if found:
             layers = merge_dicts(layers, read_yaml(shipped))
     return layers
 
