@@ -11,8 +11,8 @@ import pytest
 from lifelongpr.cli import main
 from lifelongpr.lock import RunDirectoryBusy, RunDirectoryLock
 
-FAST = ["train.epochs=1", "train.batch_size=8", "train.batch_size_limit=8", "train.batches_per_epoch=1",
-        "memory.k_total=8"]
+FAST = ["train.epochs=1", "train.milestones=[]", "train.batch_size=8", "train.batch_size_limit=8",
+        "train.batches_per_epoch=1", "memory.k_total=8"]
 
 
 @pytest.fixture(scope="module")
@@ -78,7 +78,7 @@ def test_a_held_directory_is_refused_naming_the_pid_and_sigkill_leaves_no_stale_
 def test_demo_on_a_held_directory_is_refused(tmp_path, capsys):
     settings = tmp_path / "demo.yaml"
     settings.write_text("protocol: synth-seq1\nscale: tiny\nseed: 0\nbackbone: minkloc3d\nmethods: [ft]\n"
-                        "overrides: [train.epochs=1]\n")
+                        "overrides: [train.epochs=1, 'train.milestones=[]']\n")
     out = tmp_path / "demo"
     holder = _hold(out)
     try:
@@ -95,7 +95,7 @@ def _refused(tmp_path, protocol, case):
     out = tmp_path / "out"
     settings = tmp_path / "demo.yaml"
     settings.write_text("protocol: synth-seq1\nscale: tiny\nseed: 0\nbackbone: minkloc3d\nmethods: [ft]\n"
-                        "overrides: [train.epochs=1]\n")
+                        "overrides: [train.epochs=1, 'train.milestones=[]']\n")
     cases = {
         "mistyped model option": _run(protocol, out, "model.params.backen=torch"),
         "model option of a wrong value": _run(protocol, out, "model.params.planes=abc"),
@@ -119,7 +119,7 @@ def _refused(tmp_path, protocol, case):
                                                  "--fraction", "1.5", "--out", str(out)],
     }
     if case == "demo with a zero batch":
-        settings.write_text(settings.read_text().replace("[train.epochs=1]", "[train.batch_size=0]"))
+        settings.write_text(settings.read_text().replace("train.epochs=1,", "train.batch_size=0,"))
     return out, cases[case]
 
 
