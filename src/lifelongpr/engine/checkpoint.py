@@ -84,9 +84,9 @@ def save_checkpoint(path: str | Path, state: dict[str, Any], keep_previous: bool
                 handle.flush()
                 os.fsync(handle.fileno())
             if keep_previous and path.is_file():
-                # between these two renames the newest complete state is the .tmp file: the
-                # loader never sees a missing checkpoint without its previous one beside it
-                os.replace(path, previous_path(path))
+                # the current file becomes the previous one through a second name (a hard link, or
+                # a copy where links are not supported), so that `path` itself never goes missing
+                _keep_as_previous(path)
             os.replace(tmp, path)
         except BaseException as exc:
             try:
@@ -96,6 +96,27 @@ def save_checkpoint(path: str | Path, state: dict[str, Any], keep_previous: bool
             if isinstance(exc, OSError) and exc.filename is None:
                 raise OSError(exc.errno, exc.strerror, str(path)) from exc
             raise
+
+
+def _keep_as_previous(path: Path) -> None:
+    import shutil
+
+    previous = previous_path(path)
+    fd, link = tempfile.mkstemp(prefix=f".{previous.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    os.unlink(link)
+    try:
+        try:
+            os.link(path, link)
+        except OSError:
+            shutil.copyfile(path, link)
+        os.replace(link, previous)
+    except BaseException:
+        try:
+            os.unlink(link)
+        except FileNotFoundError:
+            pass
+        raise
 
 
 def _check_zip(path: Path) -> None:
