@@ -8,10 +8,12 @@ atomically after every epoch, so a run killed at any moment continues from its l
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import logging
 import os
+import sys
 import time
 from pathlib import Path
 from typing import Sequence
@@ -21,12 +23,16 @@ import torch
 
 from ..config import RunConfig, merge_dicts, to_dict
 from ..data.protocol import Protocol, check_protocol_data, load_protocol
-from ..errors import CheckpointError, ConfigError
+from ..errors import CheckpointError, ConfigError, DataError
+from ..jsonfile import read_json_object
 from ..progress import progress_bar
-from .checkpoint import load_checkpoint, save_checkpoint
+from .checkpoint import load_checkpoint, load_checkpoint_with_fallback, previous_path, save_checkpoint
 from .devices import resolve_device, resolve_precision, set_deterministic
+from .distributed import DistributedContext
+from ..lock import hold_run_directory, remove_stale_temporaries
 from .plan import plan_summary, training_plan
-from .trainer import Trainer, derive_seed
+from .signals import interruptible
+from .trainer import Trainer, TrainingDiverged, derive_seed
 
 log = logging.getLogger(__name__)
 
@@ -67,12 +73,65 @@ def create_strategy(cfg: RunConfig):
 
 
 def create_run_model(cfg: RunConfig, device: torch.device):
+    """The run's model; a backbone its ``model.params`` cannot build is a ConfigError."""
+    from ..errors import LifelongPRError
     from ..models import create_model
     from ..models.prompted import PromptedModel
 
     torch.manual_seed(derive_seed(cfg.seed, 7919))
-    backbone = create_model(cfg.model.backbone, **cfg.model.params)
+    try:
+        backbone = create_model(cfg.model.backbone, **cfg.model.params)
+    except LifelongPRError as exc:
+        raise ConfigError(f"model.params: {exc}") from None
+    except (TypeError, ValueError, KeyError, AssertionError) as exc:
+        raise ConfigError(f"model.params: {cfg.model.backbone} cannot be built with "
+                          f"{cfg.model.params} ({type(exc).__name__}: {exc})") from None
     return PromptedModel(backbone).to(device)
+
+
+PHASE_OPTIMIZERS = ("adam", "sgd")
+PHASE_TRAINABLE = ("all", "backbone", "prompt")
+
+
+def check_schedule(strategy, stages: int) -> None:
+    """Refuse, naming the stage and phase, a schedule the trainer would fail on mid-run."""
+    import math
+
+    for stage in range(stages):
+        for phase in strategy.phases(stage):
+            where = f"schedule of stage {stage + 1}, phase {phase.name!r}"
+            if not isinstance(phase.epochs, int) or phase.epochs < 1:
+                raise ConfigError(f"{where}: epochs must be a positive integer, got {phase.epochs!r}")
+            if not math.isfinite(phase.lr) or phase.lr <= 0:
+                raise ConfigError(f"{where}: the learning rate must be a positive number, got {phase.lr!r}")
+            if not math.isfinite(phase.weight_decay) or phase.weight_decay < 0:
+                raise ConfigError(f"{where}: weight decay must be >= 0, got {phase.weight_decay!r}")
+            if not math.isfinite(phase.lr_gamma) or phase.lr_gamma <= 0:
+                raise ConfigError(f"{where}: lr_gamma must be a positive number, got {phase.lr_gamma!r}")
+            if any(not isinstance(m, int) or m < 1 for m in phase.milestones):
+                raise ConfigError(f"{where}: milestones must be positive epoch numbers, got "
+                                  f"{phase.milestones!r}")
+            if phase.optimizer not in PHASE_OPTIMIZERS:
+                raise ConfigError(f"{where}: unknown optimiser {phase.optimizer!r} (valid: "
+                                  f"{', '.join(PHASE_OPTIMIZERS)})")
+            if phase.trainable not in PHASE_TRAINABLE:
+                raise ConfigError(f"{where}: trainable must be one of {', '.join(PHASE_TRAINABLE)}, "
+                                  f"got {phase.trainable!r}")
+
+
+def check_train_settings(cfg: RunConfig) -> None:
+    """Loop settings the trainer would only trip over after the first checkpoint."""
+    train = cfg.train
+    for key in ("batch_size", "batch_size_limit", "eval_batch_size"):
+        if getattr(train, key) < 1:
+            raise ConfigError(f"train.{key}: expected a positive integer, got {getattr(train, key)!r}")
+    if train.batch_size_limit < train.batch_size:
+        raise ConfigError(f"train.batch_size_limit: {train.batch_size_limit} is below train.batch_size "
+                          f"{train.batch_size}")
+    if train.batches_per_epoch < 0:
+        raise ConfigError(f"train.batches_per_epoch: expected >= 0, got {train.batches_per_epoch!r}")
+    if cfg.memory.k_total < 0:
+        raise ConfigError(f"memory.k_total: expected >= 0, got {cfg.memory.k_total!r}")
 
 
 def prepare_model_for_state(model, state: dict, prompt_cfg: dict | None) -> None:
@@ -102,10 +161,34 @@ def _json_default(obj):
     raise TypeError(f"not JSON serialisable: {type(obj).__name__}")
 
 
+def load_results(path: Path) -> dict:
+    """A finished run's ``results.json``, checked to hold what its readers use."""
+    from ..evaluation import RecallMatrix
+
+    data = read_json_object(path)
+    if data.get("status") != "finished":
+        raise DataError(f"{path}: expected 'status': 'finished', got {data.get('status')!r}")
+    RecallMatrix.from_json(data, source=str(path))
+    metrics = data.get("metrics")
+    if not isinstance(metrics, dict) or not all(isinstance(metrics.get(k), (int, float))
+                                                for k in ("mR@1", "mIR@1", "F")):
+        raise DataError(f"{path}: field 'metrics' must hold numbers mR@1, mIR@1 and F")
+    return data
+
+
 def write_json_atomic(path: Path, data) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(data, indent=2, default=_json_default))
-    os.replace(tmp, path)
+    from ..data.clouds import atomic_write_bytes
+
+    atomic_write_bytes(path, json.dumps(data, indent=2, default=_json_default).encode("utf-8"))
+
+
+def check_run_config(cfg: RunConfig, stages: int, strategy=None, device: torch.device | None = None):
+    """Everything about a configuration that can be refused before a run writes: the method and
+    its parameters, the loop settings, every stage's schedule and the model. Returns the model."""
+    strategy = strategy if strategy is not None else create_strategy(cfg)
+    check_train_settings(cfg)
+    check_schedule(strategy, stages)
+    return create_run_model(cfg, device if device is not None else torch.device("cpu"))
 
 
 class LifelongRun:
@@ -113,8 +196,10 @@ class LifelongRun:
 
     def __init__(self, cfg: RunConfig, out_dir: str | Path, protocol: Protocol | None = None,
                  environments: list[str] | None = None, progress: bool = True,
-                 hooks: Sequence = ()) -> None:
+                 hooks: Sequence = (), dist: DistributedContext | None = None) -> None:
         self.cfg = cfg
+        # a multi-process run (torchrun): rank 0 evaluates, selects and writes; see engine/distributed
+        self.dist = dist or DistributedContext()
         self.out = Path(out_dir)
         self.protocol = protocol or load_protocol(cfg.protocol, cfg.data_root or None)
         if environments is not None:
@@ -122,13 +207,17 @@ class LifelongRun:
                 self.protocol, environments=[self.protocol.environment(n) for n in environments])
         if not self.protocol.environments:
             raise ConfigError(f"protocol {self.protocol.name}: no environment to train on")
-        self.progress = progress
+        self.progress = progress and self.dist.is_main
         # a program's own trackers (lifelongpr.engine.tracking.MetricHook), beside cfg.log's
         self.extra_hooks = list(hooks)
         from .tracking import check_log_settings
 
         check_log_settings(cfg.log)
-        self.device = resolve_device(cfg.device)
+        self.device = self.dist.device if self.dist.active else resolve_device(cfg.device)
+        if self.dist.active and cfg.train.batch_size < self.dist.world_size:
+            raise ConfigError(f"train.batch_size {cfg.train.batch_size}: fewer clouds than the "
+                              f"{self.dist.world_size} processes, so a rank would have no batch; "
+                              f"use at most {cfg.train.batch_size} processes or a larger batch")
         self.precision = resolve_precision(cfg.train.precision, self.device)
         self.strategy = create_strategy(cfg)
         self.config_dict = to_dict(cfg)
@@ -140,12 +229,10 @@ class LifelongRun:
         """``new``, ``finished`` or ``unfinished``."""
         results = self.out / RESULTS_FILE
         if results.is_file():
-            try:
-                if json.loads(results.read_text()).get("status") == "finished":
-                    return "finished"
-            except json.JSONDecodeError:
-                pass
-        if (self.out / CHECKPOINT_FILE).is_file():
+            # a damaged results.json is refused by name rather than silently trained over
+            if read_json_object(results).get("status") == "finished":
+                return "finished"
+        if (self.out / CHECKPOINT_FILE).is_file() or previous_path(self.out / CHECKPOINT_FILE).is_file():
             return "unfinished"
         return "new"
 
@@ -153,7 +240,9 @@ class LifelongRun:
         path = self.out / "config.json"
         if not path.is_file():
             return
-        stored = json.loads(path.read_text())
+        stored = read_json_object(path)
+        if not isinstance(stored.get("config", {}), dict):
+            raise DataError(f"{path}: field 'config' must be a JSON object")
         # a key added to the configuration after the run was written counts as its default value
         stored_config = merge_dicts(to_dict(RunConfig()), stored.get("config", {}))
         differ = _diff_keys(stored_config, self.config_dict)
@@ -169,28 +258,64 @@ class LifelongRun:
         ``resume=None`` continues an unfinished run of the same configuration and skips a finished
         one; ``resume=True`` insists on a checkpoint to continue from.
         """
+        status = self._check_status(resume)
+        if status == "finished":
+            return self._finished_results()
+        # everything that can be refused is checked before the first byte goes into the directory
+        model = self.validate(status)
+        # only the writing rank (rank 0 under torchrun) holds the directory
+        lock = hold_run_directory(self.out) if self.dist.is_main else contextlib.nullcontext()
+        with lock, interruptible():
+            # checked again under the lock: another process may have written the directory since
+            status = self._check_status(resume)
+            if status == "finished":
+                return self._finished_results()
+            if self.dist.is_main:
+                remove_stale_temporaries(self.out)  # what a killed predecessor was writing
+                write_json_atomic(self.out / "config.json",
+                                  {"config": self.config_dict, "environments": self.protocol.names,
+                                   "protocol": self.protocol.to_dict()})
+            self.dist.barrier()
+            if self.cfg.threads > 0:
+                torch.set_num_threads(self.cfg.threads)
+            set_deterministic(self.device, self.cfg.deterministic)
+            state = self._load_state() if status == "unfinished" else None
+            if self.progress:
+                log.info("%s", plan_summary(self.plan))
+            return self._run(state, model)
+
+    def _load_state(self) -> dict:
+        """The checkpoint to continue from; a damaged newest one gives way to the one before it."""
+        state, used, problem = load_checkpoint_with_fallback(self.out / CHECKPOINT_FILE)
+        if problem is not None:
+            print(f"lifelongpr: warning: {problem}; continuing from the previous checkpoint {used} "
+                  f"(one epoch earlier)", file=sys.stderr)
+        return state
+
+    def _check_status(self, resume: bool | None) -> str:
         self.check_same_config()
         status = self.status()
-        if status == "finished":
-            return json.loads((self.out / RESULTS_FILE).read_text())
-        if resume and status != "unfinished":
+        if resume and status == "new":
             raise CheckpointError(f"{self.out}: --resume given but there is no checkpoint to resume")
+        return status
+
+    def _finished_results(self) -> dict:
+        return load_results(self.out / RESULTS_FILE)
+
+    def validate(self, status: str = "new"):
+        """Check the protocol's files, the model, the schedule and the base model without writing
+        anything; returns the freshly built model."""
+        if self.out.exists() and not self.out.is_dir():
+            raise ConfigError(f"--out {self.out}: exists and is not a directory")
         check_protocol_data(self.protocol)
-        self.out.mkdir(parents=True, exist_ok=True)
-        write_json_atomic(self.out / "config.json",
-                          {"config": self.config_dict, "environments": self.protocol.names,
-                           "protocol": self.protocol.to_dict()})
-        if self.cfg.threads > 0:
-            torch.set_num_threads(self.cfg.threads)
-        set_deterministic(self.device, self.cfg.deterministic)
-        state = load_checkpoint(self.out / CHECKPOINT_FILE) if status == "unfinished" else None
-        if self.progress:
-            log.info("%s", plan_summary(self.plan))
-        return self._run(state)
+        model = check_run_config(self.cfg, len(self.protocol.environments), self.strategy, self.device)
+        if self.cfg.base_model and status == "new":
+            self._load_base_model(model)
+        return model
 
     # ------------------------------------------------------------------------------------------
 
-    def _run(self, state: dict | None) -> dict:
+    def _run(self, state: dict | None, model) -> dict:
         from ..data.benchmark import load_training_tuples
         from ..data.loader import TrainingSource
         from ..evaluation import RecallMatrix
@@ -202,7 +327,6 @@ class LifelongRun:
         cfg, envs = self.cfg, self.protocol.environments
         names = self.protocol.names
         T = len(envs)
-        model = create_run_model(cfg, self.device)
         memory = ReplayMemory(k_total=cfg.memory.k_total)
         mcfg = cfg.memory
         policy = SelectionPolicy(select=mcfg.select, forget=mcfg.forget, infoq=mcfg.infoq, tau=mcfg.tau,
@@ -232,9 +356,11 @@ class LifelongRun:
         eval_cache: dict = {}
         from .tracking import build_hooks
 
-        hooks = build_hooks(cfg.log, self.out) + self.extra_hooks
-        trainer = Trainer(cfg.train, cfg.seed, metrics_path=self.out / "metrics.jsonl", hooks=hooks,
-                          progress=self.progress, cloud_cache=train_cache)
+        # trackers write files: rank 0's alone
+        hooks = build_hooks(cfg.log, self.out) + self.extra_hooks if self.dist.is_main else []
+        trainer = Trainer(cfg.train, cfg.seed,
+                          metrics_path=self.out / "metrics.jsonl" if self.dist.is_main else None,
+                          hooks=hooks, progress=self.progress, cloud_cache=train_cache, dist=self.dist)
         tuples_by_env: dict[str, list] = {}
 
         def tuples_of(index: int):
@@ -293,8 +419,15 @@ class LifelongRun:
                                matrix=matrix, stages=stages, memory=memory,
                                stage_start=stage_start_state)
 
-                trainer.run_phase(ctx, self.strategy, phase, phase_index, sources, phase_state,
-                                  on_epoch_end=checkpoint)
+                try:
+                    trainer.run_phase(ctx, self.strategy, phase, phase_index, sources, phase_state,
+                                      on_epoch_end=checkpoint)
+                except TrainingDiverged as exc:
+                    kept = self.out / CHECKPOINT_FILE
+                    raise TrainingDiverged(
+                        f"{exc}; the last good checkpoint {kept} is kept"
+                        + ("" if kept.is_file() else " (none was written yet)")
+                        + ": lower train.lr (or set train.grad_clip) and run again") from None
                 phase_index += 1
                 phase_state = None
             train_seconds = time.perf_counter() - started
@@ -303,12 +436,15 @@ class LifelongRun:
             eval_started = time.perf_counter()
             row, one_percent, details = {}, {}, {}
             model.eval()
+            if self.dist.is_main:
+                for e in range(stage + 1):
+                    result = evaluate_environment(describe, envs[e])
+                    row[envs[e].name] = result["recall@1"]
+                    one_percent[envs[e].name] = result["recall@1%"]
+                    details[envs[e].name] = result["sets"]
+            row, one_percent, details = self.dist.broadcast_object((row, one_percent, details))
             for e in range(stage + 1):
-                result = evaluate_environment(describe, envs[e])
-                matrix[stage][e] = result["recall@1"]
-                row[envs[e].name] = result["recall@1"]
-                one_percent[envs[e].name] = result["recall@1%"]
-                details[envs[e].name] = result["sets"]
+                matrix[stage][e] = row[envs[e].name]
             eval_seconds = time.perf_counter() - eval_started
 
             # update the replay memory with this environment
@@ -317,10 +453,13 @@ class LifelongRun:
                 mem_started = time.perf_counter()
                 tuples = tuples_of(stage)
                 features = None
-                if mcfg.select == "greedy" or mcfg.forget == "greedy" or mcfg.infoq:
+                if self.dist.is_main and (mcfg.select == "greedy" or mcfg.forget == "greedy" or mcfg.infoq):
                     features = self._memory_features(model, describe, tuples)
                 rng = np.random.default_rng(derive_seed(cfg.seed, stage, 104729))
-                memory.update(env.name, tuples, policy, features=features, rng=rng)
+                if self.dist.is_main:  # replay selection and InfoQ: rank 0, then broadcast
+                    memory.update(env.name, tuples, policy, features=features, rng=rng)
+                if self.dist.active:
+                    memory.load_state_dict(self.dist.broadcast_object(memory.state_dict()))
                 memory_seconds = time.perf_counter() - mem_started
 
             stages.append({
@@ -337,8 +476,9 @@ class LifelongRun:
                 hook.stage(stage, row, one_percent)
             summary = ", ".join(f"{k} {v:.1f}" for k, v in row.items())
             trained = f"base model {cfg.base_model}" if from_base else f"{train_seconds:.0f}s train"
-            log.info("[%s] stage %d/%d %s: R@1 %s (%s, %.0fs eval)", cfg.method.get("name"),
-                     stage + 1, T, env.name, summary, trained, eval_seconds)
+            if self.dist.is_main:
+                log.info("[%s] stage %d/%d %s: R@1 %s (%s, %.0fs eval)", cfg.method.get("name"),
+                         stage + 1, T, env.name, summary, trained, eval_seconds)
             stage += 1
             phase_index = 0
             stage_start_state = None
@@ -368,10 +508,15 @@ class LifelongRun:
             "seconds": float(sum(s["seconds"] for s in stages)),
             "precision": self.precision,
             "plan": self.plan,
+            "world_size": self.dist.world_size,
             "config": self.config_dict,
         }
-        write_json_atomic(self.out / RESULTS_FILE, results)
-        (self.out / "results.md").write_text(results_markdown(results))
+        if self.dist.is_main:
+            from ..data.clouds import atomic_write_bytes
+
+            write_json_atomic(self.out / RESULTS_FILE, results)
+            atomic_write_bytes(self.out / "results.md", results_markdown(results).encode("utf-8"))
+        self.dist.barrier()  # no rank leaves before the results are written
         return results
 
     # ------------------------------------------------------------------------------------------
@@ -429,7 +574,9 @@ class LifelongRun:
         return features / np.maximum(norms, 1e-12)
 
     def _save(self, *, stage, phase, phase_state, model, matrix, stages, memory, stage_start) -> None:
-        save_checkpoint(self.out / CHECKPOINT_FILE, {
+        if not self.dist.is_main:
+            return
+        save_checkpoint(self.out / CHECKPOINT_FILE, keep_previous=True, state={
             "stage": stage, "phase": phase, "phase_state": phase_state,
             "model": model.state_dict() if phase_state is not None else None,
             "stage_start_model": stage_start if phase_state is not None else
@@ -443,6 +590,8 @@ class LifelongRun:
     def _save_model(self, model, path: Path, environments: list[str]) -> None:
         from ..models.registry import model_spec
 
+        if not self.dist.is_main:
+            return
         save_checkpoint(path, {
             "kind": "model", "model": model_spec(model.backbone), "state": model.state_dict(),
             "prompt": self._prompt_cfg() if model.prompt is not None else None,
