@@ -129,7 +129,7 @@ def small_map(tmp_path_factory):
         for i in range(6):
             rel = f"run{r}/{i}.bin"
             (root / f"run{r}").mkdir(exist_ok=True)
-            write_bin(root / rel, rng.uniform(-1, 1, size=(512, 3)))
+            write_bin(root / rel, rng.uniform(-1, 1, size=(4096, 3)))  # benchmark submaps: 4096 points
             run[i] = {"query": rel, "northing": float(10 * i), "easting": float(r)}
         runs.append(run)
     (root / "db.pickle").write_bytes(pickle.dumps(runs))
@@ -174,9 +174,9 @@ def test_query_refuses_wrong_clouds_and_foreign_indexes(small_map, tmp_path, cap
     write_bin(short, np.zeros((100, 3)))
     code = main(["query", "--index", str(idx), "--cloud", str(short), "--device", "cpu"])
     err = capsys.readouterr().err
-    assert code == 2 and "short.bin" in err and "(512, 3)" in err
+    assert code == 2 and "short.bin" in err and "(4096, 3)" in err
     with pytest.raises(DataError, match="query cloud"):
-        rec.recognise(np.zeros((512, 2)))
+        rec.recognise(np.zeros((4096, 2)))
     foreign = tmp_path / "foreign.npz"
     np.savez(foreign, descriptors=np.zeros((2, 256)))
     code = main(["query", "--index", str(foreign), "--cloud", str(short), "--device", "cpu"])
