@@ -277,7 +277,7 @@ def test_a_full_disk_keeps_what_was_written_and_the_run_continues_afterwards(
     disk.install(monkeypatch)
     code = main(_args(protocol, "ft", out))
     monkeypatch.undo()
-    err = capsys.readouterr().err.strip().splitlines()
+    err = _refusal_lines(capsys.readouterr().err)
     assert disk.calls > budget, "the run never reached the failing write"
     assert code == 1 and len(err) == 1 and "no space left" in err[0]
     if (out / "checkpoint.pt").exists():
@@ -289,6 +289,12 @@ def test_a_full_disk_keeps_what_was_written_and_the_run_continues_afterwards(
 
 
 # -- damaged checkpoints ----------------------------------------------------------------------
+
+def _refusal_lines(stderr: str) -> list[str]:
+    """stderr without the tiny data set's own warnings (its tuples have no negatives), which are
+    not the run's refusal."""
+    return [line for line in stderr.strip().splitlines() if "training tuples" not in line]
+
 
 def _interrupted_run(protocol, out, monkeypatch, saves: int):
     """A run stopped (as by SIGTERM) after its ``saves``-th checkpoint."""
@@ -351,7 +357,7 @@ def test_both_checkpoints_damaged_is_refused_naming_the_file(protocol, tmp_path,
     before = {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()}
     capsys.readouterr()
     assert main(_args(protocol, "ft", out)) == 2
-    err = capsys.readouterr().err.strip().splitlines()
+    err = _refusal_lines(capsys.readouterr().err)
     assert len(err) == 1 and "checkpoint.pt" in err[0] and "checkpoint.prev.pt" in err[0]
     after = {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()}
     assert after.keys() == before.keys() and all(after[k] == before[k] for k in before if k != "config.json")
@@ -378,7 +384,7 @@ def test_a_nan_loss_stops_naming_stage_epoch_and_batch_and_keeps_the_last_checkp
     monkeypatch.setattr(Strategy, "batch_loss", diverging)
     out = tmp_path / "nan"
     assert main(_args(protocol, "ft", out)) == 2
-    err = capsys.readouterr().err.strip().splitlines()
+    err = _refusal_lines(capsys.readouterr().err)
     assert len(err) == 1
     assert "stage 2 (dcc)" in err[0] and "epoch 2" in err[0] and "batch 2" in err[0] and "nan" in err[0]
     assert str(out / "checkpoint.pt") in err[0]
