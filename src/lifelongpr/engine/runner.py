@@ -13,7 +13,6 @@ import dataclasses
 import json
 import logging
 import os
-import sys
 import time
 from pathlib import Path
 from typing import Sequence
@@ -275,8 +274,7 @@ class LifelongRun:
         """The checkpoint to continue from; a damaged newest one gives way to the one before it."""
         state, used, problem = load_checkpoint_with_fallback(self.out / CHECKPOINT_FILE)
         if problem is not None:
-            print(f"lifelongpr: warning: {problem}; continuing from the previous checkpoint {used} "
-                  f"(one epoch earlier)", file=sys.stderr)
+            log.warning("%s; continuing from the previous checkpoint %s (one epoch earlier)", problem, used)
         return state
 
     def _check_status(self, resume: bool | None) -> str:
