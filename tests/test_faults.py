@@ -291,9 +291,9 @@ def test_a_full_disk_keeps_what_was_written_and_the_run_continues_afterwards(
 # -- damaged checkpoints ----------------------------------------------------------------------
 
 def _refusal_lines(stderr: str) -> list[str]:
-    """stderr without the tiny data set's own warnings (its tuples have no negatives), which are
-    not the run's refusal."""
-    return [line for line in stderr.strip().splitlines() if "training tuples" not in line]
+    """stderr without the tiny data set's own warnings (``environment ...: tuples without negatives``,
+    ``no batch held a valid triplet``), which are not the run's refusal."""
+    return [line for line in stderr.strip().splitlines() if not line.startswith("environment ")]
 
 
 def _interrupted_run(protocol, out, monkeypatch, saves: int):
