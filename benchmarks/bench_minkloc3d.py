@@ -1,6 +1,6 @@
 """MinkLoc3D training / inference speed and peak memory, per sparse backend and precision.
 
-    /work/venv/bin/python benchmarks/bench_minkloc3d.py [--batch 8 32] [--backends torch spconv]
+    python benchmarks/bench_minkloc3d.py [--batch 8 32] [--backends torch spconv]
         [--precision fp32 bf16] [--steps 3] [--threads 2] [--uniform] [--no-reference]
 
 One JSON line per measurement. Backends: ours on every installed sparse backend, and, when

@@ -1,6 +1,6 @@
 """PatchAugNet speed: training and inference clouds/s, peak memory, fp32 and bf16 autocast.
 
-Run:  /work/venv/bin/python benchmarks/bench_patchaugnet.py [--batches 8 32] [--steps 2]
+Run:  python benchmarks/bench_patchaugnet.py [--batches 8 32] [--steps 2]
 
 One JSON line per measurement (same helpers and conventions as ``bench_pointnetvlad.py``).
 """

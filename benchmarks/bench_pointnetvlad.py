@@ -1,6 +1,6 @@
 """PointNetVLAD speed: our matmul layout against the public Conv2d layout, side by side in one process.
 
-Run:  /work/venv/bin/python benchmarks/bench_pointnetvlad.py [--batches 8 32] [--steps 3] [--quick]
+Run:  python benchmarks/bench_pointnetvlad.py [--batches 8 32] [--steps 3] [--quick]
 
 What it does:
 1. builds ``ReferencePointNetVLAD`` below, a layer-for-layer copy of the public PyTorch port's layout

@@ -1,6 +1,6 @@
 """Cost of LifelongPR's prompt module beside a MinkLoc3D training step, on the same batch.
 
-    /work/venv/bin/python benchmarks/bench_prompt.py [--batch 32] [--points 4096] [--steps 3] [--threads 2]
+    python benchmarks/bench_prompt.py [--batch 32] [--points 4096] [--steps 3] [--threads 2]
 
 One JSON line: median seconds of (a) the prompt module's forward + backward alone, (b) a MinkLoc3D
 training step without the prompt (forward, batch-hard triplet loss, backward, Adam step), (c) the
