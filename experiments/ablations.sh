@@ -2,21 +2,23 @@
 # The paper's Table 4 rows (a)-(f), Table 5's training strategies, and the replay-feature choice,
 # on synth-seq2 (MinkLoc3D). Every row is a lifelongpr run with the same plain first stage, so the
 # first row trains it and the others start from its stage_0.pt (base_model); the runs differ only
-# in what happens from the second environment on. Resumable run by run.
-#   bash experiments/ablations.sh [OUT] [SEED]
+# in what happens from the second environment on. Every seed gets its own run folders
+# (NAME-seedS), so the report pairs the rows seed by seed. Resumable run by run.
+#   bash experiments/ablations.sh [OUT] [SEEDS]
 set -euo pipefail
 out=${1:-results/ablations}
-seed=${2:-0}
+seeds=${2:-"0 1 2"}
 lifelongpr generate --protocol synth-seq2 --scale small --seed 0 --out data/synth-seq2
-base="$out/a-random-random/stage_0.pt"
 run() {  # name, then --set overrides
   local name=$1; shift
   local sets=()
   for s in "$@"; do sets+=(--set "$s"); done
-  [ "$name" = a-random-random ] || sets+=(--set "base_model=$base")
+  [ "$name" = a-random-random ] || sets+=(--set "base_model=$out/a-random-random-seed$seed/stage_0.pt")
   lifelongpr run --protocol data/synth-seq2/protocol.yaml --method lifelongpr --backbone minkloc3d \
-    --config configs/experiments/small.yaml --seed "$seed" --quiet --out "$out/$name" --set "name=$name" "${sets[@]}"
+    --config configs/experiments/small.yaml --seed "$seed" --quiet --out "$out/$name-seed$seed" \
+    --set "name=$name" "${sets[@]}"
 }
+for seed in $seeds; do
 # Table 4: select / forget / InfoQ / prompt
 run a-random-random        memory.select=random memory.forget=random memory.infoq=false method.prompt=false
 run b-random-greedy        memory.select=random memory.forget=greedy memory.infoq=false method.prompt=false
@@ -30,4 +32,5 @@ run strategy-one-stage     method.training_strategy=one-stage
 run strategy-prompt-only   method.training_strategy=prompt-only
 # the diversity score without its feature term (the spatial term of Eq. 7 alone)
 run diversity-spatial      memory.diversity=spatial
+done
 lifelongpr report "$out" --out "$out/report"

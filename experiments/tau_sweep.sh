@@ -6,18 +6,20 @@
 # The buffer between held-out and kept training submaps is the true-neighbour radius (25 m): the
 # default (the negative radius, 50-60 m) keeps only 12-38% of the `small` scale's short routes,
 # and on 23-76 training submaps InfoQ is 1.0 everywhere, so every tau gives the same run.
-#   bash experiments/tau_sweep.sh [OUT] [SEED]
+# Every seed gets its own run folders (tau-T-seedS).
+#   bash experiments/tau_sweep.sh [OUT] [SEEDS]
 set -euo pipefail
 out=${1:-results/tau_sweep}
-seed=${2:-0}
+seeds=${2:-"0 1 2"}
 lifelongpr generate --protocol synth-seq2 --scale small --seed 0 --out data/synth-seq2
 lifelongpr validation-split --protocol data/synth-seq2/protocol.yaml --out data/synth-seq2-val --buffer 25
-base="$out/tau-0.5/stage_0.pt"
-for tau in 0.5 1 2 4 8 16; do
-  shared=()
-  [ "$tau" = 0.5 ] || shared=(--set "base_model=$base")
-  lifelongpr run --protocol data/synth-seq2-val/protocol.yaml --method lifelongpr --backbone minkloc3d \
-    --config configs/experiments/small.yaml --seed "$seed" --quiet --out "$out/tau-$tau" \
-    --set memory.tau=$tau --set method.prompt=false --set "name=tau-$tau" "${shared[@]}"
+for seed in $seeds; do
+  for tau in 0.5 1 2 4 8 16; do
+    shared=()
+    [ "$tau" = 0.5 ] || shared=(--set "base_model=$out/tau-0.5-seed$seed/stage_0.pt")
+    lifelongpr run --protocol data/synth-seq2-val/protocol.yaml --method lifelongpr --backbone minkloc3d \
+      --config configs/experiments/small.yaml --seed "$seed" --quiet --out "$out/tau-$tau-seed$seed" \
+      --set memory.tau=$tau --set method.prompt=false --set "name=tau-$tau" "${shared[@]}"
+  done
 done
 lifelongpr report "$out" --out "$out/report"

@@ -57,6 +57,20 @@ def test_training_strategies_and_first_stage():
         LifelongPR({"prompt_lr": "fast"}, cfg)
 
 
+def test_first_stage_rate_applies_to_the_first_stage_alone():
+    from lifelongpr.strategies import FineTune
+
+    cfg = TrainConfig(epochs=3, milestones=[2], lr=1e-2, first_stage_lr=3e-3)
+    ft = FineTune({}, cfg)
+    assert [p.lr for s in range(3) for p in ft.phases(s)] == [3e-3, 1e-2, 1e-2]
+    two = LifelongPR({"prompt_epochs": 2, "backbone_epochs": 4}, cfg)
+    assert [p.lr for p in two.phases(0)] == [3e-3]
+    assert [p.lr for p in two.phases(1)] == [1e-3, 2e-4]  # the method's own rates stay
+    assert [p.lr for p in FineTune({}, TrainConfig(lr=1e-2)).phases(0)] == [1e-2]
+    with pytest.raises(ConfigError, match="train.first_stage_lr"):
+        FineTune({}, TrainConfig(first_stage_lr=-1.0)).phases(0)
+
+
 def test_shipped_recipe_is_the_papers():
     """Paper "Implementation details" / REFERENCE.md section 2: 60 epochs x0.1 at 30 for the first
     stage, then 40 + 40 (prompt at 1e-3, backbone at 2e-4), x0.1 at 20 in each phase; 40 epochs at

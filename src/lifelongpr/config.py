@@ -273,6 +273,9 @@ class TrainConfig:
     first_stage_epochs: int = 0
     # lr milestones of the first stage when given (defaults to `milestones`)
     first_stage_milestones: typing.Optional[list[int]] = None
+    # learning rate of the first stage when > 0 (defaults to `lr`): a base model trained at the
+    # shipped rate while the later stages of a short schedule move faster
+    first_stage_lr: float = 0.0
     batch_size: int = 16
     batch_size_limit: int = 256
     batch_expansion_rate: float = 1.4

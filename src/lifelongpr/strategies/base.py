@@ -163,7 +163,11 @@ class Strategy:
         step so (``config/default.yaml``: 60 epochs, lr 1e-3, weight decay 1e-3, x0.1 at 30)."""
         cfg = self.train_cfg
         epochs, milestones, keys = self.stage_schedule(stage)
-        return [Phase(name="train", epochs=epochs, lr=cfg.lr, weight_decay=cfg.weight_decay,
+        if cfg.first_stage_lr < 0:
+            raise ConfigError(f"train.first_stage_lr: expected a positive rate (or 0: train.lr), "
+                              f"got {cfg.first_stage_lr!r}")
+        lr = cfg.first_stage_lr if stage == 0 and cfg.first_stage_lr > 0 else cfg.lr
+        return [Phase(name="train", epochs=epochs, lr=lr, weight_decay=cfg.weight_decay,
                       milestones=milestones, lr_gamma=cfg.lr_gamma, keys=keys)]
 
     def plan(self, stage: int) -> list[dict]:
