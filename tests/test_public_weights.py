@@ -14,13 +14,16 @@ from lifelongpr.models.public_weights import import_public_weights, map_public_s
 from lifelongpr.models.registry import create_model
 
 
-def _minkloc_public_state(seed=0):
-    """MinkLoc3D v1 (MinkFPN_GeM, planes 32-64-64) as MinkowskiEngine's modules name and shape it."""
+def _minkloc_public_state(seed=0, matrix_1x1=False):
+    """MinkLoc3D v1 (MinkFPN_GeM, planes 32-64-64) as MinkowskiEngine's modules name and shape it;
+    ``matrix_1x1``: as 0.5.x stores a kernel-size-1 convolution, an ``(in, out)`` matrix."""
     g = torch.Generator().manual_seed(seed)
     state = {}
 
     def conv(name, k, cin, cout):
         state[f"{name}.kernel"] = torch.randn(k ** 3, cin, cout, generator=g) * 0.1
+        if k == 1 and matrix_1x1:
+            state[f"{name}.kernel"] = state[f"{name}.kernel"][0]
 
     def bn(name, c):
         state[f"{name}.bn.weight"] = 1 + 0.1 * torch.randn(c, generator=g)
@@ -68,6 +71,21 @@ def test_minkowski_layout_maps_kernels_in_the_engines_offset_order():
     assert torch.equal(mapped["backbone.blocks.1.0.downsample.1.weight"],
                        public["backbone.blocks.1.0.downsample.1.bn.weight"])
     assert float(mapped["pooling.p"]) == pytest.approx(3.2)
+
+
+def test_engine_0_5_one_by_one_kernels_are_matrices():
+    """MinkowskiEngine 0.5 (the public MinkLoc3D's engine) keeps a kernel-size-1 convolution as an
+    ``(in, out)`` matrix, 0.4 as ``(1, in, out)``: both import, to the same weights."""
+    model = create_model("minkloc3d")
+    old = map_public_state(_minkloc_public_state(), "minkloc3d", model)
+    new_layout = _minkloc_public_state(matrix_1x1=True)
+    assert new_layout["backbone.conv1x1.0.kernel"].shape == (64, 256)
+    new = map_public_state(new_layout, "minkloc3d", model)
+    for key, value in old.items():
+        assert torch.equal(new[key], value), key
+    bad = dict(new_layout, **{"backbone.conv1x1.0.kernel": torch.zeros(64, 128)})
+    with pytest.raises(CheckpointError, match=r"conv1x1.0.kernel: shape \(64, 128\)"):
+        map_public_state(bad, "minkloc3d", model)
 
 
 def test_engine_kernel_layout_against_dense_conv3d():
@@ -148,3 +166,87 @@ def test_unsafe_or_foreign_files_are_refused(tmp_path):
         read_public_state(evil)
     with pytest.raises(CheckpointError, match="weight file not found"):
         read_public_state(tmp_path / "none.pth")
+
+
+def _public_minkloc_class():
+    """``MinkLoc`` of the public jac99/MinkLoc3D code, imported from ``$LIFELONGPR_MINKLOC3D_SRC`` (a
+    checkout of that repository; nothing of it lives here), with MinkowskiEngine
+    (``scripts/install_minkowski.sh``). Skips when either is missing."""
+    import importlib
+    import os
+    import sys
+    from pathlib import Path
+
+    import lifelongpr.models.sparse_minkowski  # noqa: F401  (restores collections.Sequence for 0.5.4)
+
+    pytest.importorskip("MinkowskiEngine", reason="MinkowskiEngine is not installed "
+                                                   "(scripts/install_minkowski.sh builds it)")
+    src = os.environ.get("LIFELONGPR_MINKLOC3D_SRC")
+    if not src or not (Path(src) / "models" / "minkloc.py").is_file():
+        pytest.skip("the public MinkLoc3D code is not available: set LIFELONGPR_MINKLOC3D_SRC to a "
+                    "checkout of github.com/jac99/MinkLoc3D")
+    # its top-level packages are called models/ and layers/: import them, then take them out of
+    # sys.modules again so that no other test sees those names
+    saved = {k: v for k, v in sys.modules.items() if k.split(".")[0] in ("models", "layers")}
+    for k in saved:
+        del sys.modules[k]
+    sys.path.insert(0, str(src))
+    try:
+        return importlib.import_module("models.minkloc").MinkLoc
+    finally:
+        sys.path.remove(str(src))
+        for k in [k for k in sys.modules if k.split(".")[0] in ("models", "layers")]:
+            del sys.modules[k]
+        sys.modules.update(saved)
+
+
+def _voxel_interior_clouds(batch, points, seed):
+    """Clouds in [-1, 1] whose points keep clear of the 0.01 voxel faces, so that the public
+    float32 ``floor(x / 0.01)`` and ours (in float64) give the same voxels."""
+    g = torch.Generator().manual_seed(seed)
+    cells = torch.randint(-100, 100, (batch, points, 3), generator=g).double()
+    jitter = 0.8 * (torch.rand(batch, points, 3, generator=g, dtype=torch.float64) - 0.5)
+    return ((cells + 0.5 + jitter) * 0.01).float()
+
+
+def test_import_matches_the_public_minkowski_engine_forward(tmp_path):
+    """The released layout, written by the public MinkLoc3D code itself (config ``models/minkloc3d.txt``:
+    MinkFPN_GeM, planes 32-64-64, layers 1-1-1, one top-down layer, conv0 kernel 5, 256-d) with
+    random weights and batch-norm statistics, gives after our import the public model's descriptors
+    on MinkowskiEngine's own forward."""
+    MinkLoc = _public_minkloc_class()
+    import MinkowskiEngine as ME
+
+    torch.manual_seed(0)
+    public = MinkLoc("MinkFPN_GeM", in_channels=1, feature_size=256, output_dim=256, planes=[32, 64, 64],
+                     layers=[1, 1, 1], num_top_down=1, conv0_kernel_size=5)
+    with torch.no_grad():  # the public init leaves BN at the identity: make every statistic count
+        for module in public.modules():
+            if isinstance(module, torch.nn.BatchNorm1d):
+                c = module.num_features
+                module.weight.copy_(1 + 0.2 * torch.randn(c))
+                module.bias.copy_(0.1 * torch.randn(c))
+                module.running_mean.copy_(0.1 * torch.randn(c))
+                module.running_var.copy_(0.5 + torch.rand(c))
+        public.pooling.p.fill_(3.3)
+    public.eval()
+    released = tmp_path / "minkloc3d_baseline.pth"
+    torch.save(public.state_dict(), released)  # as the public training/trainer.py saves its weights
+    ours = create_model("minkloc3d", weights=released).eval()
+
+    clouds = _voxel_interior_clouds(3, 4096, seed=1)
+    expected = []
+    with torch.no_grad():
+        # one cloud a call, as the public eval/evaluate.py runs it (ME.utils.sparse_quantize at 0.01,
+        # feature 1 per voxel): on CPU the engine's global pooling returns a batch's rows permuted
+        for cloud in clouds:
+            coords = ME.utils.batched_coordinates([ME.utils.sparse_quantize(coordinates=cloud,
+                                                                            quantization_size=0.01)])
+            assert ours.voxelize(cloud[None]).feats.shape[0] == coords.shape[0]
+            expected.append(public({"coords": coords, "features": torch.ones(coords.shape[0], 1)}))
+        expected = torch.cat(expected)
+        got = ours(clouds)
+    assert got.shape == expected.shape == (3, 256)
+    assert expected.abs().max() > 0.1  # not a vanishing descriptor (about 0.56 here)
+    # measured: 3e-7 (float32); a kernel with the engine's offsets left unordered is 6e-3 off
+    torch.testing.assert_close(got, expected, atol=1e-5, rtol=0)

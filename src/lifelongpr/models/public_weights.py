@@ -9,7 +9,9 @@ Formats (the state_dict key layouts, as read from the public repositories):
     ``...norm1.bn.*``, ``...downsample.0.kernel`` / ``downsample.1.bn.*``, ``backbone.conv1x1.<i>.kernel``,
     ``backbone.tconvs.<i>.kernel``, ``pooling.p`` (GeM). A MinkowskiEngine kernel is
     ``(kernel_volume, in, out)`` like ours, but enumerates the offsets x fastest where we run z
-    fastest (:func:`lifelongpr.models.sparse_minkowski.engine_offset_order`); ``MinkowskiBatchNorm``
+    fastest (:func:`lifelongpr.models.sparse_minkowski.engine_offset_order`); 0.5.x (the public
+    MinkLoc3D's engine) stores a kernel-size-1 convolution as an ``(in, out)`` matrix, 0.4.x as
+    ``(1, in, out)``: both import. ``MinkowskiBatchNorm``
     wraps a ``BatchNorm1d`` named ``bn``. Only the GeM head (``MinkFPN_GeM``, the paper's) maps.
 ``pointnetvlad``
     The PyTorch port (cattaneod/PointNetVlad-Pytorch ``models/PointNetVlad.py``; InCloud ships the
@@ -119,9 +121,12 @@ def map_public_state(state: Mapping[str, torch.Tensor], fmt: str, model: torch.n
     mapped: dict[str, torch.Tensor] = {}
     unused = []
     for key, value in state.items():
+        released_shape = tuple(value.shape)
         if BACKBONE_OF_FORMAT[fmt] == "minkloc3d":
             target_key, is_kernel = _minkowski_key(key)
             if target_key in ours and is_kernel:
+                if value.dim() == 2 and tuple(ours[target_key].shape[:1]) == (1,):
+                    value = value[None]  # engine 0.5: a kernel-size-1 convolution is an (in, out) matrix
                 value = _engine_kernel_to_ours(value) if value.shape == ours[target_key].shape else value
         else:
             target_key = key
@@ -131,7 +136,7 @@ def map_public_state(state: Mapping[str, torch.Tensor], fmt: str, model: torch.n
             unused.append(key)
             continue
         if tuple(value.shape) != tuple(ours[target_key].shape):
-            raise CheckpointError(f"{source}: {key}: shape {tuple(value.shape)} does not fit our "
+            raise CheckpointError(f"{source}: {key}: shape {released_shape} does not fit our "
                                   f"{target_key} {tuple(ours[target_key].shape)} (another configuration "
                                   f"than the paper's {BACKBONE_OF_FORMAT[fmt]}?)")
         mapped[target_key] = value.to(ours[target_key].dtype)
