@@ -17,11 +17,12 @@ from ...errors import ConfigError
 SCALES: dict[str, dict[str, int]] = {
     "tiny": dict(train_runs=2, train_submaps=8, test_runs=2, test_submaps=8,
                  single_runs=1, single_submaps=40, single_laps=2),
-    # `lifelongpr demo`: the four synth-seq1 domains trained three times over in about 14 minutes.
+    # `lifelongpr demo`: the four synth-seq1 domains (80 training submaps each, 200 for the
+    # MulRan-like ones), sized so that FT and LifelongPR finish within 10 minutes on 2 cores.
     # Three laps per single-session run: two thirds of its scans are revisit queries, so the
     # MulRan-like recalls are not left to a few dozen queries
-    "demo": dict(train_runs=2, train_submaps=75, test_runs=3, test_submaps=50,
-                 single_runs=2, single_submaps=150, single_laps=3),
+    "demo": dict(train_runs=2, train_submaps=40, test_runs=3, test_submaps=40,
+                 single_runs=2, single_submaps=120, single_laps=3),
     "small": dict(train_runs=4, train_submaps=50, test_runs=3, test_submaps=50,
                   single_runs=2, single_submaps=80, single_laps=3),
     "full": dict(train_runs=8, train_submaps=500, test_runs=6, test_submaps=200,
