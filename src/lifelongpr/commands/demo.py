@@ -1,7 +1,8 @@
 """``lifelongpr demo``: the main job, end to end with no arguments.
 
 Generates ``synth-seq1`` at the demo scale, runs the config's methods on MinkLoc3D (FT and
-LifelongPR; ``--methods ft,incloud,lifelongpr`` adds InCloud), prints the comparison table and writes the recall-matrix heatmaps. Settings: configs/experiments/demo.yaml.
+LifelongPR; ``--methods ft,incloud,lifelongpr`` adds InCloud), prints the comparison table and
+writes the recall-matrix heatmaps. Settings: configs/experiments/demo.yaml.
 The methods whose first stage is plain training share one base model (the first one's
 ``stage_0.pt``), as the paper starts every method from one backbone trained on Oxford.
 Every step is resumable: run it again to continue an interrupted demo.

@@ -15,7 +15,7 @@
 # - small batches at a higher rate: batch 8 (no growth) and every learning rate x3 (train.lr 3e-3;
 #   LifelongPR's prompt / backbone / no-prompt rates 3e-3 / 6e-4 / 3e-3, the paper's 5:1 kept);
 # - 32 replay pairs instead of 256 (the demo's environments hold 80-200 training submaps each).
-# Measured on 2 quiet cores: see the README (the demo's time and table).
+# Its time and table on 2 quiet cores: docs/results.md, "The demo (current settings)".
 protocol: synth-seq1
 scale: demo
 seed: 0
