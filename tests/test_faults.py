@@ -137,6 +137,32 @@ def test_sigkill_at_random_moments_then_resume_is_identical_lifelongpr(protocol,
     _kill_and_resume(protocol, "lifelongpr", tmp_path, tmp_path_factory, seed=KILL_SEEDS["lifelongpr"])
 
 
+def test_a_kill_while_the_results_are_written_leaves_a_run_that_finishes(protocol, tmp_path,
+                                                                         tmp_path_factory, monkeypatch):
+    """The last writes of a run: killed while results.md is written (its temporary file left), the
+    run is not yet finished, so the next start completes it, with both files and no stray file."""
+    from lifelongpr.data import clouds
+
+    expected, _ = _reference(protocol, "ft", tmp_path_factory)
+    out = tmp_path / "run"
+    write = clouds.atomic_write_bytes
+
+    def killed_on_results_md(path, data, *args, **kwargs):
+        if Path(path).name == "results.md":
+            (Path(path).parent / ".results.md.dead.tmp").write_bytes(data[:10])
+            raise SystemExit(137)
+        return write(path, data, *args, **kwargs)
+
+    monkeypatch.setattr(clouds, "atomic_write_bytes", killed_on_results_md)
+    with pytest.raises(SystemExit):
+        main(_args(protocol, "ft", out))
+    monkeypatch.setattr(clouds, "atomic_write_bytes", write)
+    assert not (out / "results.json").exists()
+    assert main(_args(protocol, "ft", out)) == 0
+    assert (out / "results.md").is_file() and _no_temporary_files(out)
+    assert _same(_outcome(out), expected)
+
+
 @LONG
 @pytest.mark.parametrize("method", ["ft", "incloud", "ccl", "joint"])
 def test_sigkill_at_random_moments_then_resume_is_identical(protocol, tmp_path, tmp_path_factory, method):

@@ -512,8 +512,11 @@ class LifelongRun:
         if self.dist.is_main:
             from ..data.clouds import atomic_write_bytes
 
-            write_json_atomic(self.out / RESULTS_FILE, results)
+            # results.json marks the run finished (a finished run is never entered again), so it
+            # goes last: a process killed before it leaves an unfinished run, which the next start
+            # completes, instead of a finished one without results.md and with its temporary file
             atomic_write_bytes(self.out / "results.md", results_markdown(results).encode("utf-8"))
+            write_json_atomic(self.out / RESULTS_FILE, results)
         self.dist.barrier()  # no rank leaves before the results are written
         return results
 
