@@ -316,3 +316,23 @@ def test_cross_domain_command(tmp_path, capsys):
     assert "| dcc-like |" in capsys.readouterr().out
     assert main(["cross-domain", "--world", "nowhere-like", "--scale", "tiny"]) != 0
     assert "valid domains" in capsys.readouterr().err
+
+
+def test_high_rise_worlds_repeat_one_estate_design_block_after_block(monkeypatch):
+    """Estates: several blocks hold the same towers (footprint and height), so along them the
+    buildings alone do not tell the places apart; without estates no tower design repeats."""
+    from lifelongpr.data.synth import world as world_module
+
+    def repeated_designs(style: str) -> int:
+        boxes = world_module.build_world(style, 3, 3000).static.boxes
+        towers = boxes[boxes[:, 7] == world_module.BUILDING]
+        # a design: half frontage, half depth and height, equal to float rounding
+        designs, counts = np.unique(np.round(towers[:, [4, 5, 3]], 6), axis=0, return_counts=True)
+        return int(counts.max()) if len(counts) else 0
+
+    assert repeated_designs("highrise") >= 8      # at least two estate blocks of 4 towers
+    assert repeated_designs("riverside") >= 8
+    assert repeated_designs("urban") == 1         # no estates: every building drawn on its own
+    estates_off = {**world_module.STYLES["highrise"], "estate": 0.0}
+    monkeypatch.setitem(world_module.STYLES, "highrise", estates_off)
+    assert repeated_designs("highrise") == 1

@@ -23,8 +23,11 @@ SCALES: dict[str, dict[str, int]] = {
     # MulRan-like recalls are not left to a few dozen queries
     "demo": dict(train_runs=2, train_submaps=40, test_runs=3, test_submaps=40,
                  single_runs=2, single_submaps=120, single_laps=3),
+    # `small`: the research setting (configs/experiments/small.yaml). 240 scans per single-session
+    # test run give the MulRan-like domains ~125 revisit queries a run (80 gave 25, so one
+    # Recall@1 moved by +-7 points from the queries drawn alone; Oxford-like has 300)
     "small": dict(train_runs=4, train_submaps=50, test_runs=3, test_submaps=50,
-                  single_runs=2, single_submaps=80, single_laps=3),
+                  single_runs=2, single_submaps=240, single_laps=3),
     "full": dict(train_runs=8, train_submaps=500, test_runs=6, test_submaps=200,
                  single_runs=2, single_submaps=1500, single_laps=2),
 }

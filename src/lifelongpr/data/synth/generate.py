@@ -37,7 +37,8 @@ from .raycast import make_caster, trace
 from .sensors import PLATFORMS, SENSORS, Path as RoutePath, rotate
 from .world import GROUND, REFLECTANCE, World, _offset_corners, build_world
 
-FORMAT_VERSION = 3   # 2: storage frames per domain, In-house-like test areas; 3: dense MulRan-like training
+FORMAT_VERSION = 4   # 2: storage frames per domain, In-house-like test areas; 3: dense MulRan-like
+#                      training; 4: housing estates in high-rise and riverside worlds
 POINTS = 4096
 EPOCH = 1_400_000_000.0  # seconds: the first session's start
 
@@ -291,7 +292,7 @@ def _check_out(out: Path) -> None:
 def plan_summary(m) -> str:
     if not isinstance(m, dict):
         return "unreadable synth.json"
-    return f"{m.get('domain')} seed {m.get('seed')} sizes {m.get('sizes')}"
+    return f"{m.get('domain')} seed {m.get('seed')} sizes {m.get('sizes')} (format {m.get('format')})"
 
 
 def _write_csv(path: Path, run: RunPlan):

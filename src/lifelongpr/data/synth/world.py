@@ -44,7 +44,7 @@ STYLES: dict[str, dict] = {
                      depth=(14, 30), height=(25, 110), setback=(0, 5), gap=(2, 10), wing=0.35,
                      step=0.7, open_block=0.06, tree_spacing=(10, 25), tree_prob=0.45,
                      pole_spacing=25, hedge=0.15, wall=0.1, car_density=0.35, landmark=0.15,
-                     river=False, works=0.35),
+                     river=False, works=0.35, estate=0.5),
     "suburban": dict(block=(70, 120), half_width=(3.5, 6.0), sidewalk=(2.0, 3.0), frontage=(7, 13),
                      depth=(7, 12), height=(4, 9), setback=(3, 8), gap=(3, 9), wing=0.5, step=0.2,
                      open_block=0.1, tree_spacing=(8, 18), tree_prob=0.75, pole_spacing=35,
@@ -57,7 +57,7 @@ STYLES: dict[str, dict] = {
                       depth=(10, 25), height=(6, 30), setback=(0, 6), gap=(2, 14), wing=0.35,
                       step=0.35, open_block=0.35, tree_spacing=(8, 20), tree_prob=0.6,
                       pole_spacing=28, hedge=0.2, wall=0.2, car_density=0.3, landmark=0.1,
-                      river=True, works=0.3),
+                      river=True, works=0.3, estate=0.5),
 }
 
 
@@ -313,6 +313,9 @@ def build_world(style: str, seed: int, min_route_length: float,
     hw_v = _uniform(rng, p["half_width"], (n, n))
     sw_h = _uniform(rng, p["sidewalk"], (n, n))
     sw_v = _uniform(rng, p["sidewalk"], (n, n))
+    # one estate design per world, drawn from its own stream so that styles without estates keep
+    # the worlds they had
+    estate = _estate_design(np.random.default_rng([seed, 15485863]), p) if p.get("estate") else None
     if rng.random() < 0.5:  # a boulevard or two: distinctive wide streets
         hw_h[:, rng.integers(n)] *= 1.6
         hw_v[rng.integers(n), :] *= 1.6
@@ -340,7 +343,7 @@ def build_world(style: str, seed: int, min_route_length: float,
                 # water beyond the bank street, a railing and a promenade of trees
                 _fill_riverbank(b, rng, quad, edges, trees, block)
                 continue
-            _fill_block(b, rng, p, quad, edges, slots, trees, sites)
+            _fill_block(b, rng, p, quad, edges, slots, trees, sites, estate)
     static = b.build()
     tree_arr = np.asarray(trees, dtype=np.float64).reshape(-1, 6)
     lo = nodes.reshape(-1, 2).min(0)
@@ -350,6 +353,20 @@ def build_world(style: str, seed: int, min_route_length: float,
                  car_slots=np.asarray(slots, dtype=np.float64).reshape(-1, 3), trees=tree_arr,
                  site_slots=np.asarray(sites, dtype=np.float64).reshape(-1, 3),
                  extent=(float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1])))
+
+
+def _place_estate(b: _Builder, estate: np.ndarray, line: np.ndarray) -> None:
+    """The estate's towers around the block centre, aligned with its first building line; a
+    tower that would cross a building line (a smaller block) is left out."""
+    centre = line.mean(0)
+    d = line[1] - line[0]
+    u = d / max(float(np.linalg.norm(d)), 1e-9)
+    v = np.array([-u[1], u[0]])
+    yaw = math.atan2(u[1], u[0])
+    for du, dv, hf, hd, height in estate:
+        mid = centre + u * du + v * dv
+        if _inside_convex(line, _box_corners(mid[0], mid[1], hf, hd, yaw)).all():
+            b.box(mid[0], mid[1], 0.0, height, hf, hd, yaw, BUILDING)
 
 
 def _add_tree(b: _Builder, rng, x, y, trees: list, big: float = 1.0):
@@ -380,12 +397,32 @@ def _fill_riverbank(b: _Builder, rng, quad, edges, trees, block: float):
         b.cyl(pt[0], pt[1], 0.0, rng.uniform(5, 8), 0.1, POLE)
 
 
+def _estate_design(rng: np.random.Generator, p: dict) -> np.ndarray:
+    """The towers of one housing-estate design: ``(n, 5)`` rows of ``u, v, half_front, half_depth,
+    height`` in block coordinates (metres from the block centre along and across its first edge).
+
+    High-rise cities repeat one estate design block after block (rows of identical apartment
+    towers), so along an estate the buildings say little about where one is and a model must
+    look at what differs between the blocks: street furniture, trees, parked cars, the street.
+    """
+    rows, cols = int(rng.integers(1, 3)), 2
+    front, depth = rng.uniform(6.0, 9.0), rng.uniform(5.0, 7.0)   # half sizes
+    height = rng.uniform(*p["height"]) * rng.uniform(0.6, 0.9)
+    pitch_u, pitch_v = 2.0 * front + rng.uniform(3.0, 7.0), 2.0 * depth + rng.uniform(4.0, 8.0)
+    towers = [((c - (cols - 1) / 2) * pitch_u, (r - (rows - 1) / 2) * pitch_v, front, depth, height)
+              for r in range(rows) for c in range(cols)]
+    return np.asarray(towers, dtype=np.float64)
+
+
 def _fill_block(b: _Builder, rng, p: dict, quad, edges, slots: list, trees: list,
-                sites: list):
-    """Buildings along the four inset edges of a block, sidewalk trees, poles and parking."""
+                sites: list, estate: np.ndarray | None = None):
+    """Buildings along the four inset edges of a block, sidewalk trees, poles and parking (or,
+    in an estate block, the world's estate design in the middle)."""
     curb = _offset_corners(quad, np.array([e[0] for e in edges]))
     line = _offset_corners(quad, np.array([e[0] + e[1] for e in edges]))
     open_block = rng.random() < p["open_block"]
+    # drawn only where the style has estates, so that other styles keep their random streams
+    in_estate = estate is not None and not open_block and rng.random() < p["estate"]
     centre = quad.mean(0)
     for k in range(4):
         a, c = line[k], line[(k + 1) % 4]
@@ -429,7 +466,7 @@ def _fill_block(b: _Builder, rng, p: dict, quad, edges, slots: list, trees: list
         elif rng.random() < p["wall"]:
             mid = line[k] + u * length / 2 + inward * 0.3
             b.box(mid[0], mid[1], 0.0, rng.uniform(1.0, 2.5), length / 2 - 2, 0.15, yaw, WALL)
-        if open_block:
+        if open_block or in_estate:
             continue
         # buildings facing this street
         s = rng.uniform(0, 6)
@@ -460,6 +497,9 @@ def _fill_block(b: _Builder, rng, p: dict, quad, edges, slots: list, trees: list
                         b.box(m3[0], m3[1], 0.0, height * rng.uniform(0.5, 1.0), wf / 2, wd / 2,
                               byaw, BUILDING)
             s += front + _uniform(rng, p["gap"])
+    if in_estate:
+        _place_estate(b, estate, line)
+        return
     interior = _offset_corners(line, np.full(4, 18.0))
     if not _inside_convex(line, interior.mean(0)[None])[0]:
         return
