@@ -71,6 +71,27 @@ def test_first_stage_rate_applies_to_the_first_stage_alone():
         FineTune({}, TrainConfig(first_stage_lr=-1.0)).phases(0)
 
 
+def test_rate_scale_moves_every_later_stage_and_keeps_the_recipes_ratios():
+    from lifelongpr.strategies import CCL, FineTune
+
+    cfg = TrainConfig(epochs=3, milestones=[2], lr=1e-3, lr_scale=10.0)
+    ft = FineTune({}, cfg)
+    assert [p.lr for s in range(3) for p in ft.phases(s)] == pytest.approx([1e-3, 1e-2, 1e-2])
+    two = LifelongPR({"prompt_epochs": 2, "backbone_epochs": 4}, cfg)
+    assert [p.lr for p in two.phases(0)] == pytest.approx([1e-3])
+    assert [p.lr for p in two.phases(1)] == pytest.approx([1e-2, 2e-3])  # still 5 : 1
+    one = LifelongPR({"training_strategy": "one-stage", "epochs": 2}, cfg).phases(1)[0].lr
+    assert one == pytest.approx({"prompt": 1e-2, "backbone": 2e-3})
+    ccl = CCL({"first_epochs": 2, "epochs": 2, "first_milestones": [], "milestones": []}, cfg)
+    assert [p.lr for s in (0, 1) for p in ccl.phases(s)] == pytest.approx([0.03, 0.3])
+    # the first stage's own rate is not scaled
+    base = FineTune({}, TrainConfig(lr=1e-3, lr_scale=10.0, first_stage_lr=3e-3))
+    assert [p.lr for s in (0, 1) for p in base.phases(s)] == pytest.approx([3e-3, 1e-2])
+    for bad in (0.0, -2.0, float("nan")):
+        with pytest.raises(ConfigError, match="train.lr_scale"):
+            FineTune({}, TrainConfig(lr_scale=bad)).phases(1)
+
+
 def test_shipped_recipe_is_the_papers():
     """Paper "Implementation details" / REFERENCE.md section 2: 60 epochs x0.1 at 30 for the first
     stage, then 40 + 40 (prompt at 1e-3, backbone at 2e-4), x0.1 at 20 in each phase; 40 epochs at

@@ -297,6 +297,12 @@ class TrainConfig:
     # proportions: 0.1 trains InCloud's 60 epochs as 6 (lr drop at 3) and LifelongPR's 40 + 40 as
     # 4 + 4 (drops at 2). ``lifelongpr plan`` shows the result.
     epoch_scale: float = 1.0
+    # Multiplies the learning rate of every phase of every method in the stages after the first
+    # (the continual updates), so an experiment file can make those updates move as far as a
+    # long schedule would while the methods keep the ratios of their recipes (LifelongPR's prompt
+    # and backbone rates, CCL's SGD rate, the plain rate of FT / InCloud / Joint). The first
+    # stage keeps its recipe's rate (or ``first_stage_lr``).
+    lr_scale: float = 1.0
     augment: AugmentConfig = field(default_factory=AugmentConfig)
 
 

@@ -9,6 +9,7 @@ progress, checkpoints and resume.
 from __future__ import annotations
 
 import copy
+import math
 import dataclasses
 from dataclasses import dataclass, field
 from typing import Any, Callable
@@ -144,6 +145,17 @@ class Strategy:
         epochs, milestones = scaled_schedule(epochs, milestones, scale)
         return epochs, milestones, {"epochs": epochs_key, "milestones": milestones_key}
 
+    def continual_rate(self, lr):
+        """A later stage's learning rate (one rate, or a rate per parameter group): the recipe's
+        rate times ``train.lr_scale``."""
+        scale = self.train_cfg.lr_scale
+        if isinstance(scale, bool) or not isinstance(scale, (int, float)) \
+                or not math.isfinite(scale) or scale <= 0:
+            raise ConfigError(f"train.lr_scale: expected a number > 0, got {scale!r}")
+        if isinstance(lr, dict):
+            return {group: rate * scale for group, rate in lr.items()}
+        return lr * scale
+
     def stage_schedule(self, stage: int) -> tuple[int, list[int], dict[str, str]]:
         """(epochs, lr milestones, keys) of a plain training stage: the first stage may train
         longer (``train.first_stage_*``)."""
@@ -166,7 +178,10 @@ class Strategy:
         if cfg.first_stage_lr < 0:
             raise ConfigError(f"train.first_stage_lr: expected a positive rate (or 0: train.lr), "
                               f"got {cfg.first_stage_lr!r}")
-        lr = cfg.first_stage_lr if stage == 0 and cfg.first_stage_lr > 0 else cfg.lr
+        if stage == 0:
+            lr = cfg.first_stage_lr if cfg.first_stage_lr > 0 else cfg.lr
+        else:
+            lr = self.continual_rate(cfg.lr)
         return [Phase(name="train", epochs=epochs, lr=lr, weight_decay=cfg.weight_decay,
                       milestones=milestones, lr_gamma=cfg.lr_gamma, keys=keys)]
 

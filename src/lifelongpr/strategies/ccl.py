@@ -102,7 +102,7 @@ class CCL(Strategy):
         else:
             epochs, milestones, keys = self.schedule(p.epochs, p.milestones, "method.epochs",
                                                      "method.milestones")
-            lr = p.lr
+            lr = self.continual_rate(p.lr)
         return [Phase("train", epochs, lr, p.weight_decay, milestones, cfg.lr_gamma,
                       optimizer="sgd", momentum=p.sgd_momentum, keys=keys)]
 

@@ -81,7 +81,7 @@ class LifelongPR(Strategy):
         else:
             milestones, milestones_key = p.milestones, "method.milestones"
         epochs, milestones, keys = self.schedule(epochs, milestones, f"method.{epochs_key}", milestones_key)
-        return Phase(name, epochs, lr, p.weight_decay, milestones, self.train_cfg.lr_gamma, keys=keys,
+        return Phase(name, epochs, self.continual_rate(lr), p.weight_decay, milestones, self.train_cfg.lr_gamma, keys=keys,
                      **kwargs)
 
     def phases(self, stage: int) -> list[Phase]:
