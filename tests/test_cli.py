@@ -50,7 +50,7 @@ def test_config_takes_a_shipped_experiment_name(tmp_path):
     args = parser.parse_args(["--protocol", "synth-seq1", "--out", str(tmp_path), "--config", "small"])
     cfg = assemble_config(args, "ft")
     small = read_yaml(resolve_config_file("small", "experiments"))
-    assert cfg.train.batch_size == small["train"]["batch_size"] == 16
+    assert cfg.train.batch_size == small["train"]["batch_size"] == 8
     assert cfg.memory.k_total == small["memory"]["k_total"]
     args.config = "no-such-experiment"
     with pytest.raises(ConfigError, match="no-such-experiment.*shipped: .*small"):
