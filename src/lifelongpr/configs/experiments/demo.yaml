@@ -6,14 +6,14 @@
 #   become 3 + 3 (x0.1 at 2 of 3, the recipe's fraction);
 # - the plain stages drop their rate late, at 3 of 4 epochs (train.milestones [50] of 60) rather
 #   than at the recipe's half: with 4-epoch stages the half leaves 2 epochs at the full rate, too
-#   few to move the model towards a new environment, and fine-tuning showed no forgetting
-#   (FT F 2.6 on the former, larger demo data, seed 0; 10.7 with the late drop). On this data
-#   seed 0 gives FT F 0.2 (9 minutes wall): the synthetic domains do not yet make fine-tuning
-#   forget reliably, whatever the schedule (docs/results.md, "The forgetting regime");
-# - the first stage (the base model every method starts from) 18 epochs, x0.1 at 15: the paper's
-#   method needs a backbone that starts strong, and FT can only forget what it learned;
-# - small batches at a higher rate: batch 8 (no growth) and every learning rate x3 (train.lr 3e-3;
-#   LifelongPR's prompt / backbone / no-prompt rates 3e-3 / 6e-4 / 3e-3, the paper's 5:1 kept);
+#   few to move the model towards a new environment (FT F 2.6 on the former demo data, seed 0;
+#   10.7 with the late drop);
+# - the first stage (the base model every method starts from) 18 epochs, x0.1 at 15, at 3e-3:
+#   the paper's method needs a backbone that starts strong, and FT can only forget what it learned;
+# - the later stages at ten times their recipes' rates, every method alike (train.lr_scale: FT
+#   1e-2, LifelongPR's prompt / backbone 1e-2 / 2e-3, the paper's 5:1 kept), in batches of 8 (no
+#   growth), as the research setting (small.yaml) does: a few steps must move the model as far
+#   as the paper's many;
 # - 32 replay pairs instead of 256 (the demo's environments hold 80-200 training submaps each).
 # Its time and table on 2 quiet cores: docs/results.md, "The demo (current settings)".
 protocol: synth-seq1
@@ -28,10 +28,6 @@ overrides:
   - train.milestones=[50]
   - train.batch_size=8
   - train.batch_size_limit=8
-  - train.lr=3e-3
+  - train.first_stage_lr=3e-3
+  - train.lr_scale=10
   - memory.k_total=32
-method_overrides:
-  lifelongpr:
-    - method.prompt_lr=3e-3
-    - method.backbone_lr=6e-4
-    - method.lr=3e-3
