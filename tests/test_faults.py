@@ -246,6 +246,26 @@ def test_a_signal_during_a_checkpoint_write_waits_for_the_file(tmp_path, monkeyp
     assert _no_temporary_files(tmp_path)
 
 
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")  # that is the point
+def test_a_signal_whose_exception_a_finaliser_swallows_still_stops_the_run():
+    """A signal handled while a ``__del__`` runs raises inside it, where Python drops the
+    exception: the next batch's check must raise it (a rare CI failure: the run went on to the
+    end and exited 0 after SIGTERM)."""
+    from lifelongpr.engine.signals import RunInterrupted, interruptible, raise_if_interrupted
+
+    class Finalised:
+        def __del__(self):
+            signal.raise_signal(signal.SIGTERM)  # handled here, in the finaliser
+            sum(range(1000))
+
+    with interruptible():
+        raise_if_interrupted()  # nothing arrived yet: no effect
+        Finalised()             # "Exception ignored in ...": the run would go on
+        with pytest.raises(RunInterrupted, match="SIGTERM"):
+            raise_if_interrupted()
+    raise_if_interrupted()      # outside a run a remembered signal is gone
+
+
 # -- a full disk ------------------------------------------------------------------------------
 
 class _FullDisk:

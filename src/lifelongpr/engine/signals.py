@@ -4,6 +4,12 @@ While :func:`interruptible` is active, the two signals raise :class:`RunInterrup
 thread. Inside a :func:`critical_section` (a checkpoint being written and renamed into place) the
 signal is only recorded and raised when the section ends, so the file being written is finished
 first. What was trained since the last checkpoint is lost; what was written is not.
+
+The handler's exception can land where Python drops it: a signal handled while a finaliser
+(``__del__``, a weakref or garbage-collector callback) runs raises inside it, and Python prints
+"Exception ignored" and goes on. So every signal is also remembered, and the training loop calls
+:func:`raise_if_interrupted` at each batch: a swallowed signal stops the run there instead of
+letting it finish as if none had come.
 """
 
 from __future__ import annotations
@@ -23,14 +29,22 @@ class RunInterrupted(Exception):
         super().__init__(f"interrupted by {self.signal_name}")
 
 
-_state = {"depth": 0, "pending": None, "active": 0}
+_state = {"depth": 0, "pending": None, "active": 0, "received": None}
 
 
 def _handler(signum, frame) -> None:
+    _state["received"] = signum
     if _state["depth"] > 0:
         _state["pending"] = signum
         return
     raise RunInterrupted(signum)
+
+
+def raise_if_interrupted() -> None:
+    """Raise :class:`RunInterrupted` for a signal that arrived in :func:`interruptible` and whose
+    exception was swallowed on its way (see the module docstring); outside a critical section."""
+    if _state["active"] and _state["depth"] == 0 and _state["received"] is not None:
+        raise RunInterrupted(_state["received"])
 
 
 @contextlib.contextmanager
@@ -55,10 +69,12 @@ def interruptible() -> Iterator[None]:
         return
     previous = {sig: signal.signal(sig, _handler) for sig in (signal.SIGINT, signal.SIGTERM)}
     _state["active"] = 1
+    _state["received"] = None
     try:
         yield
     finally:
         _state["active"] = 0
         _state["pending"] = None
+        _state["received"] = None
         for sig, old in previous.items():
             signal.signal(sig, old)

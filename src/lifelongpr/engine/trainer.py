@@ -23,6 +23,7 @@ from ..progress import bars_drawn, progress_bar
 from ..strategies.base import Phase, StageContext, Strategy
 from .devices import autocast, loader_settings
 from .distributed import DistributedContext, split_batches
+from .signals import raise_if_interrupted
 
 log = logging.getLogger(__name__)
 
@@ -180,6 +181,7 @@ class Trainer:
                                    desc=f"stage {ctx.stage + 1} {ctx.env} {phase.name} "
                                         f"epoch {epoch + 1}/{phase.epochs}")
             for batch_index, pair_items in enumerate(batches):
+                raise_if_interrupted()
                 batch = training_set.collate(pair_items)
                 if pin:
                     batch.clouds = batch.clouds.pin_memory()
