@@ -9,8 +9,8 @@ progress, checkpoints and resume.
 from __future__ import annotations
 
 import copy
-import math
 import dataclasses
+import math
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
@@ -149,8 +149,7 @@ class Strategy:
         """A later stage's learning rate (one rate, or a rate per parameter group): the recipe's
         rate times ``train.lr_scale``."""
         scale = self.train_cfg.lr_scale
-        if isinstance(scale, bool) or not isinstance(scale, (int, float)) \
-                or not math.isfinite(scale) or scale <= 0:
+        if not (math.isfinite(scale) and scale > 0):  # the config loader has checked the type
             raise ConfigError(f"train.lr_scale: expected a number > 0, got {scale!r}")
         if isinstance(lr, dict):
             return {group: rate * scale for group, rate in lr.items()}
