@@ -336,3 +336,19 @@ def test_high_rise_worlds_repeat_one_estate_design_block_after_block(monkeypatch
     estates_off = {**world_module.STYLES["highrise"], "estate": 0.0}
     monkeypatch.setitem(world_module.STYLES, "highrise", estates_off)
     assert repeated_designs("highrise") == 1
+
+
+@pytest.mark.parametrize("name", ["hankou-like", "campus-like", "dcc-like", "oxford-like"])
+def test_wuhan_and_mulran_like_domains_train_on_longer_routes(name):
+    """Wuhan- and MulRan-like training runs hold 2.5x the scale's submaps, at the domain's own
+    spacing over a route 2.5x as long (more places to learn); their test runs keep the scale's."""
+    spec = synth.DOMAINS[name]
+    density = 1.0 if name == "oxford-like" else 2.5
+    plan = plan_domain(name, "small", seed=0)
+    for run in plan.runs:
+        step = (run.s[-1] - run.s[0]) / (len(run.s) - 1)     # metres, jitter included
+        if run.split == "train":
+            assert len(run.s) == round(synth.SCALES["small"]["train_submaps"] * density)
+            assert step == pytest.approx(spec.spacing_train, rel=0.1)
+        elif spec.mode == "multi-session":
+            assert len(run.s) == synth.SCALES["small"]["test_submaps"]

@@ -66,8 +66,8 @@ class DomainSpec:
     #: separate test areas as (name, world style), each with its own database and queries;
     #: empty: one test region of ``style``
     test_areas: tuple = ()
-    #: training submaps per run relative to the scale's ``train_submaps`` (same route length, so
-    #: ``spacing_train`` shrinks by the same factor): denser sampling for single-scan domains
+    #: training submaps per run relative to the scale's ``train_submaps``, each run ``spacing_train``
+    #: apart along a route as much longer: more places to learn for the harder domains
     train_density: float = 1.0
 
 
@@ -81,6 +81,15 @@ _T_MULRAN = dict(positive=10, negative=20, time_window=90, revisit_radius=10,
 # Measured on dcc-like `small` (MinkLoc3D, 10 epochs, test R@1): 5 m x 200 submaps 58.0;
 # 2 m x 500 (this) 86.0; 5 m x 400 over a 2x longer route 82.0; 8 runs x 100 at 5 m 80.0.
 _T_WUHAN = dict(positive=15, negative=60, true_neighbour=25)
+# Wuhan-like domains: their training runs are 2.5x as long as the scale's (500 submaps at 4 m,
+# against 200 for Oxford-like), and Hankou-like streets are the urban style's. Through a
+# 70-degree forward Livox a high-rise world (wide streets, long blank facades) was barely
+# learnable: a MinkLoc3D trained 6 epochs on Hankou-like `small` alone reached 37% R@1 (high-rise),
+# 35% with 360-degree sensors instead, 37% without estates, 36% with low buildings, 42% with
+# narrow streets, 46% 2.5x as long, 65% in the urban style, 73% urban and 2.5x as long;
+# Campus-like 45% either way (its sessions mix three sensors on two platforms). A domain learned
+# to a third can hardly be forgotten: FT's F on synth-seq2 stayed near 6.
+# (The paper does not describe the Wuhan streets beyond "urban road"; this is our choice.)
 
 DOMAINS: dict[str, DomainSpec] = {
     "oxford-like": DomainSpec(
@@ -111,11 +120,11 @@ DOMAINS: dict[str, DomainSpec] = {
                     ("business", "urban"))),
     "hankou-like": DomainSpec(
         "hankou-like", "hankou", "Wuhan Hankou (Livox Avia rosette on vehicle and helmet, 30 m)",
-        "highrise", (Capture("vehicle", "livox_avia", window=25.0, rays=60000),
-                     Capture("helmet", "livox_avia", window=10.0, rays=60000)),
+        "urban", (Capture("vehicle", "livox_avia", window=25.0, rays=60000),
+                  Capture("helmet", "livox_avia", window=10.0, rays=60000)),
         ".npy", 3, "unit_ball", crop=30.0, ground_threshold=0.2, start_voxel=0.15,
         spacing_train=4.0, spacing_test=8.0, mode="multi-session", thresholds=_T_WUHAN,
-        gps_noise=0.6, origin=(3385000.0, 235000.0)),
+        gps_noise=0.6, origin=(3385000.0, 235000.0), train_density=2.5),
     "campus-like": DomainSpec(
         "campus-like", "campus", "Wuhan Campus (Livox Mid-70 / Avia, 16-beam helmet, 30 m)",
         "campus", (Capture("vehicle", "livox_mid70", window=25.0, rays=60000),
@@ -123,7 +132,7 @@ DOMAINS: dict[str, DomainSpec] = {
                    Capture("helmet", "vlp16", window=4.0, rays=43200)),
         ".npy", 3, "unit_ball", crop=30.0, ground_threshold=0.2, start_voxel=0.15,
         spacing_train=4.0, spacing_test=8.0, mode="multi-session", thresholds=_T_WUHAN,
-        gps_noise=0.6, origin=(3378000.0, 232000.0)),
+        gps_noise=0.6, origin=(3378000.0, 232000.0), train_density=2.5),
 }
 
 PROTOCOLS: dict[str, tuple] = {

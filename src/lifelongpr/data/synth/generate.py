@@ -37,8 +37,9 @@ from .raycast import make_caster, trace
 from .sensors import PLATFORMS, SENSORS, Path as RoutePath, rotate
 from .world import GROUND, REFLECTANCE, World, _offset_corners, build_world
 
-FORMAT_VERSION = 4   # 2: storage frames per domain, In-house-like test areas; 3: dense MulRan-like
-#                      training; 4: housing estates in high-rise and riverside worlds
+FORMAT_VERSION = 5   # 2: storage frames per domain, In-house-like test areas; 3: dense MulRan-like
+#                      training; 4: housing estates in high-rise and riverside worlds; 5: Wuhan-like
+#                      domains trained densely, Hankou-like in urban streets
 POINTS = 4096
 EPOCH = 1_400_000_000.0  # seconds: the first session's start
 
