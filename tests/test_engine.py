@@ -135,6 +135,39 @@ def test_resume_refuses_another_configuration(protocol, tmp_path, capsys):
     assert "train.lr" in err and "memory.tau" in err
 
 
+def test_a_finished_run_is_not_taken_for_a_run_on_changed_data(protocol, tmp_path, capsys):
+    """A finished run is skipped only while its environments' pickles are those it used: data
+    regenerated since (another generator format, other thresholds) is refused by name."""
+    import shutil
+
+    import yaml
+
+    data = tmp_path / "data"
+    shutil.copytree(protocol.parent, data)
+    spec = yaml.safe_load(protocol.read_text())
+    spec["environments"] = spec["environments"][:2]
+    spec["data_root"] = str(data.resolve())
+    two = tmp_path / "two.yaml"
+    two.write_text(yaml.safe_dump(spec))
+    out = tmp_path / "run"
+    assert main(_run_args(two, "ft", out)) == 0
+    stored = json.loads((out / "config.json").read_text())
+    assert set(stored["data"]) == {"oxford", "dcc"} and all(stored["data"].values())
+    results = (out / "results.json").read_bytes()
+    assert main(_run_args(two, "ft", out)) == 0            # unchanged data: skipped
+    pickle = data / spec["environments"][1]["train"]
+    pickle.write_bytes(pickle.read_bytes() + b"\0")
+    capsys.readouterr()
+    assert main(_run_args(two, "ft", out)) != 0
+    err = capsys.readouterr().err
+    assert "other data" in err and "dcc" in err and "oxford" not in err.split("pickles of")[1]
+    assert (out / "results.json").read_bytes() == results   # nothing written is lost
+    # a run written before the fingerprint was recorded is trusted as before
+    del stored["data"]
+    (out / "config.json").write_text(json.dumps(stored))
+    assert main(_run_args(two, "ft", out)) == 0
+
+
 def test_shared_base_model_gives_the_same_run(protocol, tmp_path, capsys):
     """InCloud started from FT's stage_0.pt reaches exactly the recall matrix of an InCloud run
     that trains its first stage itself (same seed, CPU): sharing the base changes nothing."""

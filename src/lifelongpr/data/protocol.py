@@ -182,3 +182,29 @@ def check_protocol_data(protocol: Protocol, environments: list[str] | None = Non
                 f"protocol {protocol.name}, environment {env.name}: missing data file {missing[0]} "
                 f"(data root {protocol.data_root}; generate synthetic data with `lifelongpr generate` "
                 "or pass --data-root)")
+
+
+def data_fingerprint(protocol: Protocol) -> dict[str, str | None]:
+    """Per environment, a digest of its training and evaluation pickles (``None`` where one is
+    missing or unreadable).
+
+    A run directory records it so that a finished run is not taken for a run on data that has
+    since changed (regenerated with another generator format, re-prepared with other
+    thresholds): the pickles list every submap and its positives, so any change of the places,
+    the splits or the tuples changes them. The clouds themselves are not read (that would cost
+    a pass over the data set per run)."""
+    import hashlib
+
+    prints: dict[str, str | None] = {}
+    for env in protocol.environments:
+        digest = hashlib.sha256()
+        try:
+            for path in [env.train] + [p for e in env.evaluation for p in (e.database, e.query)
+                                       if p is not None]:
+                digest.update(Path(path).read_bytes())
+                digest.update(b"\0")
+        except OSError:
+            prints[env.name] = None
+            continue
+        prints[env.name] = digest.hexdigest()[:16]
+    return prints

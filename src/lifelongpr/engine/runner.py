@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from ..config import RunConfig, merge_dicts, to_dict
-from ..data.protocol import Protocol, check_protocol_data, load_protocol
+from ..data.protocol import Protocol, check_protocol_data, data_fingerprint, load_protocol
 from ..errors import CheckpointError, ConfigError, DataError
 from ..jsonfile import read_json_object
 from ..progress import progress_bar
@@ -250,6 +250,18 @@ class LifelongRun:
         if differ:
             raise ConfigError(f"{self.out}: holds a run of another configuration (keys that differ: "
                               f"{', '.join(differ)}); use another --out or the same settings")
+        # runs written before the fingerprint was recorded carry none and are trusted as before
+        stored_data = stored.get("data")
+        if isinstance(stored_data, dict):
+            current = data_fingerprint(self.protocol)
+            changed = [name for name in self.protocol.names
+                       if stored_data.get(name) is not None and current.get(name) is not None
+                       and stored_data[name] != current[name]]
+            if changed:
+                raise ConfigError(
+                    f"{self.out}: holds a run on other data: the training or evaluation pickles of "
+                    f"{', '.join(changed)} differ from those the run used (regenerated or "
+                    "re-prepared since?); use another --out, or delete the directory to rerun")
 
     def run(self, resume: bool | None = None) -> dict:
         """Run (or continue) the whole sequence; returns the results dictionary.
@@ -273,7 +285,8 @@ class LifelongRun:
                 remove_stale_temporaries(self.out)  # what a killed predecessor was writing
                 write_json_atomic(self.out / "config.json",
                                   {"config": self.config_dict, "environments": self.protocol.names,
-                                   "protocol": self.protocol.to_dict()})
+                                   "protocol": self.protocol.to_dict(),
+                                   "data": data_fingerprint(self.protocol)})
             self.dist.barrier()
             if self.cfg.threads > 0:
                 torch.set_num_threads(self.cfg.threads)
