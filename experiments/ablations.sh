@@ -6,6 +6,7 @@
 # (NAME-seedS), so the report pairs the rows seed by seed. Resumable run by run.
 #   bash experiments/ablations.sh [OUT] [SEEDS]
 set -euo pipefail
+. "$(dirname "$0")/base_model.sh"
 out=${1:-results/ablations}
 seeds=${2:-"0 1 2"}
 lifelongpr generate --protocol synth-seq2 --scale small --seed 0 --out data/synth-seq2
@@ -13,7 +14,9 @@ run() {  # name, then --set overrides
   local name=$1; shift
   local sets=()
   for s in "$@"; do sets+=(--set "$s"); done
-  [ "$name" = a-random-random ] || sets+=(--set "base_model=$out/a-random-random-seed$seed/stage_0.pt")
+  shared=()
+  [ "$name" = a-random-random ] || shared_base "$out/$name-seed$seed" "$out/a-random-random-seed$seed/stage_0.pt"
+  sets+=("${shared[@]}")
   lifelongpr run --protocol data/synth-seq2/protocol.yaml --method lifelongpr --backbone minkloc3d \
     --config configs/experiments/small.yaml --seed "$seed" --quiet --out "$out/$name-seed$seed" \
     --set "name=$name" "${sets[@]}"

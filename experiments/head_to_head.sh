@@ -6,6 +6,7 @@
 # METHODS "ft joint" judges a benchmark setting by FT's forgetting and Joint's bound alone, as a
 # setting must be chosen without looking at the methods it is meant to compare.
 set -euo pipefail
+. "$(dirname "$0")/base_model.sh"
 out=${1:-results/head_to_head}
 seeds=${2:-"0 1 2 3 4"}
 protocols=${3:-"synth-seq1 synth-seq2"}
@@ -19,7 +20,7 @@ for protocol in $protocols; do
     base="$out/$protocol/ft-seed$seed/stage_0.pt"
     for method in $methods; do
       shared=()
-      case $method in incloud|joint|lifelongpr) shared=(--set "base_model=$base") ;; esac
+      case $method in incloud|joint|lifelongpr) shared_base "$out/$protocol/$method-seed$seed" "$base" ;; esac
       lifelongpr run --protocol "data/$protocol/protocol.yaml" --method "$method" --backbone minkloc3d \
         --config configs/experiments/small.yaml --seed "$seed" --quiet \
         --out "$out/$protocol/$method-seed$seed" "${shared[@]}"

@@ -9,6 +9,7 @@
 # Every seed gets its own run folders (tau-T-seedS).
 #   bash experiments/tau_sweep.sh [OUT] [SEEDS]
 set -euo pipefail
+. "$(dirname "$0")/base_model.sh"
 out=${1:-results/tau_sweep}
 seeds=${2:-"0 1 2"}
 lifelongpr generate --protocol synth-seq2 --scale small --seed 0 --out data/synth-seq2
@@ -16,7 +17,7 @@ lifelongpr validation-split --protocol data/synth-seq2/protocol.yaml --out data/
 for seed in $seeds; do
   for tau in 0.5 1 2 4 8 16; do
     shared=()
-    [ "$tau" = 0.5 ] || shared=(--set "base_model=$out/tau-0.5-seed$seed/stage_0.pt")
+    [ "$tau" = 0.5 ] || shared_base "$out/tau-$tau-seed$seed" "$out/tau-0.5-seed$seed/stage_0.pt"
     lifelongpr run --protocol data/synth-seq2-val/protocol.yaml --method lifelongpr --backbone minkloc3d \
       --config configs/experiments/small.yaml --seed "$seed" --quiet --out "$out/tau-$tau-seed$seed" \
       --set memory.tau=$tau --set method.prompt=false --set "name=tau-$tau" "${shared[@]}"

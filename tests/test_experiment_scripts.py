@@ -1,0 +1,39 @@
+"""The batch scripts' choice of a shared base model (experiments/base_model.sh)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+SCRIPT = Path(__file__).resolve().parents[1] / "experiments" / "base_model.sh"
+
+
+def _shared(run: Path, base: Path) -> list[str]:
+    # the helper calls `python`: the interpreter running the tests stands in for it
+    bindir = run.parent / "bin"
+    bindir.mkdir(exist_ok=True)
+    if not (bindir / "python").exists():
+        (bindir / "python").symlink_to(sys.executable)
+    out = subprocess.run(
+        ["bash", "-c", f'. "{SCRIPT}"; shared_base "$1" "$2"; printf "%s\\n" "${{shared[@]}}"',
+         "bash", str(run), str(base)],
+        check=True, capture_output=True, text=True, env={"PATH": f"{bindir}:/usr/bin:/bin"})
+    return [line for line in out.stdout.splitlines() if line]
+
+
+def test_a_run_shares_the_base_when_it_exists_and_keeps_what_it_recorded(tmp_path):
+    run, base = tmp_path / "incloud-seed0", tmp_path / "ft-seed0" / "stage_0.pt"
+    # a new run without the base (a new machine: the committed FT run holds no checkpoint)
+    assert _shared(run, base) == []
+    base.parent.mkdir()
+    base.write_bytes(b"x")
+    assert _shared(run, base) == ["--set", f"base_model={base}"]
+    # a run already started keeps its recorded choice, whether the base exists or not
+    run.mkdir()
+    (run / "config.json").write_text(json.dumps({"config": {"base_model": None}}))
+    assert _shared(run, base) == []
+    (run / "config.json").write_text(json.dumps({"config": {"base_model": "results/x/stage_0.pt"}}))
+    base.unlink()
+    assert _shared(run, base) == ["--set", "base_model=results/x/stage_0.pt"]
