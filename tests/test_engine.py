@@ -169,11 +169,18 @@ def test_a_finished_run_is_not_taken_for_a_run_on_changed_data(protocol, tmp_pat
 
 
 def test_shared_base_model_gives_the_same_run(protocol, tmp_path, capsys):
-    """InCloud started from FT's stage_0.pt reaches exactly the recall matrix of an InCloud run
-    that trains its first stage itself (same seed, CPU): sharing the base changes nothing."""
+    """InCloud, Joint and LifelongPR started from FT's stage_0.pt reach exactly the recall matrix
+    of a run that trains its first stage itself (same seed, CPU): sharing the base changes
+    nothing, so a batch whose base is gone (experiments/base_model.sh) gives the same numbers."""
     two = _two_env_protocol(protocol, tmp_path)
     assert main(_run_args(two, "ft", tmp_path / "ft")) == 0
     base = tmp_path / "ft" / "stage_0.pt"
+    for method in ("joint", "lifelongpr"):
+        assert main(_run_args(two, method, tmp_path / f"{method}-own")) == 0
+        assert main(_run_args(two, method, tmp_path / f"{method}-shared", [f"base_model={base}"])) == 0
+        own = json.loads((tmp_path / f"{method}-own" / "results.json").read_text())
+        shared = json.loads((tmp_path / f"{method}-shared" / "results.json").read_text())
+        assert shared["recall_matrix"] == own["recall_matrix"], method
     assert main(_run_args(two, "incloud", tmp_path / "own")) == 0
     assert main(_run_args(two, "incloud", tmp_path / "shared", [f"base_model={base}"])) == 0
     own = json.loads((tmp_path / "own" / "results.json").read_text())
