@@ -9,7 +9,7 @@ shared_base() {
   local run=$1 base=$2 recorded
   shared=()
   if [ -f "$run/config.json" ]; then
-    recorded=$(python -c 'import json, sys; print(json.load(open(sys.argv[1]))["config"].get("base_model") or "")' "$run/config.json")
+    recorded=$(python -c 'import json, sys; print((json.load(open(sys.argv[1])).get("config") or {}).get("base_model") or "")' "$run/config.json")
     if [ -n "$recorded" ]; then shared=(--set "base_model=$recorded"); fi
   elif [ -f "$base" ]; then
     shared=(--set "base_model=$base")

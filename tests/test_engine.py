@@ -155,8 +155,16 @@ def test_a_finished_run_is_not_taken_for_a_run_on_changed_data(protocol, tmp_pat
     assert set(stored["data"]) == {"oxford", "dcc"} and all(stored["data"].values())
     results = (out / "results.json").read_bytes()
     assert main(_run_args(two, "ft", out)) == 0            # unchanged data: skipped
+    # the same tuples written again (other bytes, same content) are the same data ...
+    from lifelongpr.data.benchmark import load_training_tuples, write_training_tuples
+
     pickle = data / spec["environments"][1]["train"]
-    pickle.write_bytes(pickle.read_bytes() + b"\0")
+    tuples = load_training_tuples(pickle)
+    write_training_tuples(pickle, tuples, root=pickle.parent)
+    assert main(_run_args(two, "ft", out)) == 0
+    # ... a submap moved by 2 m is not
+    tuples[0].position = tuples[0].position + 2.0
+    write_training_tuples(pickle, tuples, root=pickle.parent)
     capsys.readouterr()
     assert main(_run_args(two, "ft", out)) != 0
     err = capsys.readouterr().err
@@ -175,9 +183,12 @@ def test_shared_base_model_gives_the_same_run(protocol, tmp_path, capsys):
     two = _two_env_protocol(protocol, tmp_path)
     assert main(_run_args(two, "ft", tmp_path / "ft")) == 0
     base = tmp_path / "ft" / "stage_0.pt"
+    short = ["method.prompt_epochs=1", "method.backbone_epochs=1"]    # LifelongPR's 40 + 40
     for method in ("joint", "lifelongpr"):
-        assert main(_run_args(two, method, tmp_path / f"{method}-own")) == 0
-        assert main(_run_args(two, method, tmp_path / f"{method}-shared", [f"base_model={base}"])) == 0
+        extra = short if method == "lifelongpr" else []
+        assert main(_run_args(two, method, tmp_path / f"{method}-own", extra)) == 0
+        assert main(_run_args(two, method, tmp_path / f"{method}-shared",
+                              extra + [f"base_model={base}"])) == 0
         own = json.loads((tmp_path / f"{method}-own" / "results.json").read_text())
         shared = json.loads((tmp_path / f"{method}-shared" / "results.json").read_text())
         assert shared["recall_matrix"] == own["recall_matrix"], method

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -19,7 +20,7 @@ def _shared(run: Path, base: Path) -> list[str]:
     out = subprocess.run(
         ["bash", "-c", f'. "{SCRIPT}"; shared_base "$1" "$2"; printf "%s\\n" "${{shared[@]}}"',
          "bash", str(run), str(base)],
-        check=True, capture_output=True, text=True, env={"PATH": f"{bindir}:/usr/bin:/bin"})
+        check=True, capture_output=True, text=True, env={**os.environ, "PATH": f"{bindir}{os.pathsep}{os.environ['PATH']}"})
     return [line for line in out.stdout.splitlines() if line]
 
 

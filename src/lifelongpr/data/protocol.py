@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from ..config import from_dict, read_yaml, resolve_config_file
-from ..errors import ConfigError
+from ..errors import ConfigError, LifelongPRError
 from .clouds import safe_is_file
 
 EVALUATION_MODES = ("multi-session", "single-session")
@@ -184,26 +184,56 @@ def check_protocol_data(protocol: Protocol, environments: list[str] | None = Non
                 "or pass --data-root)")
 
 
+
 def data_fingerprint(protocol: Protocol) -> dict[str, str | None]:
-    """Per environment, a digest of its training and evaluation pickles (``None`` where one is
-    missing or unreadable).
+    """Per environment, a digest of what its training and evaluation pickles say (``None`` where
+    one is missing or unreadable).
 
     A run directory records it so that a finished run is not taken for a run on data that has
     since changed (regenerated with another generator format, re-prepared with other
-    thresholds): the pickles list every submap and its positives, so any change of the places,
-    the splits or the tuples changes them. The clouds themselves are not read (that would cost
-    a pass over the data set per run)."""
+    thresholds). The digest is of the content, not the bytes: every submap's run folder and file
+    name, its positives and non-negatives, its position to the millimetre, the evaluation runs and
+    true neighbours. So the same data set pickled by numpy 1 or 2, with paths of another machine,
+    gives the same digest. The clouds themselves are not read (a pass over the data set per run).
+    """
     import hashlib
+
+    import numpy as np
+
+    from .benchmark import load_evaluation_sets, load_training_tuples
+
+    def tail(path: str) -> str:           # run folder / cloud folder / file: machine-free
+        return "/".join(Path(path).parts[-3:])
+
+    def millimetres(values) -> bytes:
+        a = np.asarray(values, dtype=np.float64)
+        return np.where(np.isfinite(a), np.round(a * 1000.0), -2.0**62).astype("<i8").tobytes()
+
+    def indices(values) -> bytes:
+        return np.asarray(values, dtype="<i8").tobytes()
 
     prints: dict[str, str | None] = {}
     for env in protocol.environments:
         digest = hashlib.sha256()
         try:
-            for path in [env.train] + [p for e in env.evaluation for p in (e.database, e.query)
-                                       if p is not None]:
-                digest.update(Path(path).read_bytes())
-                digest.update(b"\0")
-        except OSError:
+            for t in load_training_tuples(env.train, root=env.root, check_files=False):
+                digest.update(f"{t.id}|{t.timestamp}|{tail(t.path)}|".encode())
+                for part in (indices(t.positives), indices(t.non_negatives), millimetres(t.position)):
+                    digest.update(part)
+            for e in env.evaluation:
+                sets = load_evaluation_sets(e.database, e.query, root=env.root, check_files=False)
+                digest.update(f"|{e.name}|{sets.mode}|".encode())
+                for run in list(sets.database) + list(sets.queries or []):
+                    digest.update("|".join(tail(p) for p in run.paths).encode())
+                    digest.update(millimetres(run.positions))
+                    if run.timestamps is not None:
+                        digest.update(millimetres(run.timestamps))
+                for run in sets.true_neighbours or []:
+                    for neighbours in run:
+                        for other in sorted(neighbours):
+                            digest.update(f"{other}:".encode() + indices(neighbours[other]))
+        except (OSError, LifelongPRError):
+            # missing or unreadable data: compared by nothing here, named by the run's own checks
             prints[env.name] = None
             continue
         prints[env.name] = digest.hexdigest()[:16]

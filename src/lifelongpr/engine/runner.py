@@ -221,6 +221,7 @@ class LifelongRun:
         self.strategy = create_strategy(cfg)
         self.config_dict = to_dict(cfg)
         self.plan = training_plan(cfg, self.protocol.names, self.protocol.name, self.strategy)
+        self._data_fingerprint: dict | None = None     # read once, when first needed
 
     # ------------------------------------------------------------------------------------------
 
@@ -253,15 +254,22 @@ class LifelongRun:
         # runs written before the fingerprint was recorded carry none and are trusted as before
         stored_data = stored.get("data")
         if isinstance(stored_data, dict):
-            current = data_fingerprint(self.protocol)
+            current = self.data_fingerprint()
             changed = [name for name in self.protocol.names
                        if stored_data.get(name) is not None and current.get(name) is not None
                        and stored_data[name] != current[name]]
             if changed:
                 raise ConfigError(
                     f"{self.out}: holds a run on other data: the training or evaluation pickles of "
-                    f"{', '.join(changed)} differ from those the run used (regenerated or "
-                    "re-prepared since?); use another --out, or delete the directory to rerun")
+                    f"{', '.join(changed)} under {self.protocol.data_root} say other things than "
+                    "those the run used (another --data-root, or data regenerated or re-prepared "
+                    "since); use another --out for this data")
+
+    def data_fingerprint(self) -> dict:
+        """:func:`~lifelongpr.data.protocol.data_fingerprint` of the protocol, read once."""
+        if self._data_fingerprint is None:
+            self._data_fingerprint = data_fingerprint(self.protocol)
+        return self._data_fingerprint
 
     def run(self, resume: bool | None = None) -> dict:
         """Run (or continue) the whole sequence; returns the results dictionary.
@@ -286,7 +294,7 @@ class LifelongRun:
                 write_json_atomic(self.out / "config.json",
                                   {"config": self.config_dict, "environments": self.protocol.names,
                                    "protocol": self.protocol.to_dict(),
-                                   "data": data_fingerprint(self.protocol)})
+                                   "data": self.data_fingerprint()})
             self.dist.barrier()
             if self.cfg.threads > 0:
                 torch.set_num_threads(self.cfg.threads)
