@@ -1,9 +1,11 @@
 # The research setting: synth-seq1 / synth-seq2 at the `small` scale (200 training submaps per
-# environment, 500 for the MulRan-like ones) on 2 CPU cores. It shrinks the shipped recipes (the
+# environment, 500 for the MulRan-like and Wuhan-like ones) on 2 CPU cores. It shrinks the shipped recipes (the
 # method files) and keeps their proportions: every phase's epochs x 0.1 with milestones at the same
 # fraction (plain stages 60 -> 6 epochs, x0.1 at 3; LifelongPR 40 + 40 -> 4 + 4, at 2; CCL 200 ->
-# 20 per stage, at 12 and 16), and the replay memory scaled with the data (the paper keeps 256
-# pairs of Oxford's 21,711 submaps; here 32 pairs of 200 per environment).
+# 20 per stage, at 12 and 16), and the replay memory made smaller, though not in proportion: 32
+# place pairs against 200-500 training submaps per environment (6-16%), where the paper keeps
+# 256 of Oxford's 21,711 (1.2%). In proportion it would hold 2-6 pairs. With it InCloud ends
+# level with Joint on synth-seq1 (docs/results.md), so the room above InCloud is small.
 # A tenth of the epochs is about a hundredth of the paper's steps per stage, and at the shipped
 # rates the continual updates then barely move the model (FT forgot 6.3 +- 7.1 points on
 # synth-seq1 and 0.5 +- 2.0 on synth-seq2). So the continual stages run at ten times their
