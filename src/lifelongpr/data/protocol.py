@@ -184,7 +184,6 @@ def check_protocol_data(protocol: Protocol, environments: list[str] | None = Non
                 "or pass --data-root)")
 
 
-
 def data_fingerprint(protocol: Protocol) -> dict[str, str | None]:
     """Per environment, a digest of what its training and evaluation pickles say (``None`` where
     one is missing or unreadable).
