@@ -88,3 +88,23 @@ def test_release_schedule_first_and_later_stages():
     (later,) = strategy.phases(1)
     assert (first.epochs, first.lr, first.milestones, first.optimizer) == (200, 0.03, [120, 160], "sgd")
     assert (later.epochs, later.lr, later.milestones, later.momentum) == (200, 0.03, [120, 160], 0.9)
+
+
+def test_projection_head_starts_from_the_run_seed_whatever_the_process_drew_before():
+    # the head is built with the strategy, before the run seeds its model; a process starts from a
+    # random global seed, so without its own seed two runs of one seed began from different heads
+    from lifelongpr.config import build_run_config
+    from lifelongpr.engine.runner import create_strategy
+
+    def head_weights(seed, global_seed):
+        torch.manual_seed(global_seed)
+        cfg = build_run_config("seq1", "ccl", "minkloc3d", [f"seed={seed}"])
+        return torch.cat([p.detach().flatten() for p in create_strategy(cfg).head.parameters()])
+
+    assert torch.equal(head_weights(0, 1), head_weights(0, 2))
+    assert not torch.equal(head_weights(0, 1), head_weights(1, 1))
+    torch.manual_seed(5)
+    expected = torch.rand(3)
+    torch.manual_seed(5)
+    create_strategy(build_run_config("seq1", "ccl", "minkloc3d", ["seed=0"]))
+    assert torch.equal(torch.rand(3), expected)  # the global generator is left as it was

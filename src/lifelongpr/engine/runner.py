@@ -68,7 +68,12 @@ def create_strategy(cfg: RunConfig):
     cls = strategy_class(name) if isinstance(name, str) else None
     if cls is None:
         raise ConfigError(f"method.name: unknown method {name!r} (valid: {', '.join(method_names())})")
-    return cls(cfg.method, cfg.train)
+    # a strategy may build modules of its own (CCL's projection head): their initial weights come
+    # from the run's seed, not from the process's random initial seed, and the global generator
+    # is left as it was
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(derive_seed(cfg.seed, 7927))
+        return cls(cfg.method, cfg.train)
 
 
 def create_run_model(cfg: RunConfig, device: torch.device):
