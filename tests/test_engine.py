@@ -210,6 +210,28 @@ def test_shared_base_model_gives_the_same_run(protocol, tmp_path, capsys):
     assert "own objective" in capsys.readouterr().err
 
 
+def test_a_base_model_is_judged_by_its_first_stage_not_by_later_stage_settings(protocol, tmp_path, capsys):
+    """A base trained under another later-stage rate (train.lr_scale) or other later-stage epochs
+    (with train.first_stage_epochs fixing the first) is what this run's first stage would train,
+    so it is shared, with the same result; another first-stage schedule is refused by its key."""
+    two = _two_env_protocol(protocol, tmp_path)
+    first = ["train.first_stage_epochs=1", "train.first_stage_milestones=[]"]
+    assert main(_run_args(two, "ft", tmp_path / "ft", first + ["train.lr_scale=3"])) == 0
+    base = tmp_path / "ft" / "stage_0.pt"
+    later = first + ["train.lr_scale=10", "train.epochs=2", "train.milestones=[1]"]
+    assert main(_run_args(two, "ft", tmp_path / "own", later)) == 0
+    assert main(_run_args(two, "ft", tmp_path / "shared", later + [f"base_model={base}"])) == 0
+    own = json.loads((tmp_path / "own" / "results.json").read_text())
+    shared = json.loads((tmp_path / "shared" / "results.json").read_text())
+    assert shared["recall_matrix"] == own["recall_matrix"]
+    capsys.readouterr()
+    assert main(_run_args(two, "ft", tmp_path / "e2", ["train.first_stage_epochs=2", "train.first_stage_milestones=[]",
+                                                       f"base_model={base}"])) != 0
+    assert "train.first_stage_epochs (x train.epoch_scale): the first stage's epochs 2 here, 1 in the base" in capsys.readouterr().err
+    assert main(_run_args(two, "ft", tmp_path / "m", first + ["train.margin=0.5", f"base_model={base}"])) != 0
+    assert "train.margin" in capsys.readouterr().err
+
+
 def test_resume_without_checkpoint_is_an_error(protocol, tmp_path, capsys):
     two = _two_env_protocol(protocol, tmp_path)
     assert main(_run_args(two, "ft", tmp_path / "fresh") + ["--resume"]) != 0

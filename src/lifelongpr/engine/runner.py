@@ -20,7 +20,7 @@ from typing import Sequence
 import numpy as np
 import torch
 
-from ..config import RunConfig, merge_dicts, to_dict
+from ..config import RunConfig, from_dict, merge_dicts, to_dict
 from ..data.protocol import Protocol, check_protocol_data, data_fingerprint, load_protocol
 from ..errors import CheckpointError, ConfigError, DataError
 from ..jsonfile import read_json_object
@@ -53,6 +53,10 @@ CHECKPOINT_FILE = "checkpoint.pt"
 MODEL_FILE = "model.pt"
 # Keys (dotted) that may differ between a run and its resumption without changing its results.
 RESUME_FREE_KEYS = {"device", "threads", "train.num_workers", "log"}
+# the train keys that shape a stage's schedule: a base model is compared on the first stage's
+# planned schedule instead (Runner._first_stage_differences)
+SCHEDULE_KEYS = {"epochs", "milestones", "lr", "epoch_scale", "lr_scale", "first_stage_epochs",
+                 "first_stage_milestones", "first_stage_lr"}
 
 
 def method_names() -> list[str]:
@@ -580,13 +584,44 @@ class LifelongRun:
         if base_class is None or not base_class.plain_first_stage:
             raise CheckpointError(f"{path}: written by a {base_method!r} run, whose first stage is "
                                   f"not plain training")
-        differ = []
-        for key in ("seed", "train", "model"):
-            differ += _diff_keys({key: stored.get(key)}, {key: self.config_dict.get(key)})
+        differ = self._first_stage_differences(stored)
         if differ:
             raise CheckpointError(f"{path}: its first stage was trained with other settings (keys "
                                   f"that differ: {', '.join(differ)}); train the first stage instead")
         return state["state"]
+
+    def _first_stage_differences(self, stored: dict) -> list[str]:
+        """The settings under which a base model's run (``stored``, its config) would have trained
+        another first stage than this run's: the seed, the model, the first stage's schedule (its
+        epochs, rate and milestones after scaling, compared as planned, so that a key which only
+        shapes the later stages, such as ``train.lr_scale`` or the later stages' epochs when
+        ``train.first_stage_epochs`` is set, does not count) and every other ``train`` setting."""
+        differ = []
+        for key in ("seed", "model"):
+            differ += _diff_keys({key: stored.get(key)}, {key: self.config_dict.get(key)})
+        mine = {k: v for k, v in self.config_dict.get("train", {}).items() if k not in SCHEDULE_KEYS}
+        theirs = {k: v for k, v in (stored.get("train") or {}).items() if k not in SCHEDULE_KEYS}
+        differ += _diff_keys({"train": theirs}, {"train": mine})
+        try:
+            stored_cfg = from_dict(RunConfig, merge_dicts(to_dict(RunConfig()), stored))
+            stored_plan = [phase.to_plan() for phase in create_strategy(stored_cfg).phases(0)]
+        except ConfigError:
+            return differ + ["train (the first stage cannot be planned from the stored settings)"]
+        for phase, theirs_plan in zip(self.strategy.phases(0), stored_plan):
+            names = {"epochs": f"{phase.keys.get('epochs', 'train.epochs')} (x train.epoch_scale)",
+                     "milestones": phase.keys.get("milestones", "train.milestones"),
+                     "lr": "train.first_stage_lr" if self.cfg.train.first_stage_lr > 0 else "train.lr"}
+            mine_plan = phase.to_plan()
+            for field, name in names.items():
+                if mine_plan.get(field) != theirs_plan.get(field):
+                    differ.append(f"{name}: the first stage's {field} {mine_plan.get(field)} here, "
+                                  f"{theirs_plan.get(field)} in the base")
+            differ += [f"train (the first stage's {field})" for field in sorted(set(mine_plan) | set(theirs_plan))
+                       if field not in names and mine_plan.get(field) != theirs_plan.get(field)
+                       and f"train.{field}" not in differ]
+        if len(stored_plan) != len(self.strategy.phases(0)):
+            differ.append("train (the first stage's phases)")
+        return differ
 
     def _prompt_cfg(self) -> dict:
         params = getattr(self.strategy, "params", None)
