@@ -607,20 +607,18 @@ class LifelongRun:
             stored_plan = [phase.to_plan() for phase in create_strategy(stored_cfg).phases(0)]
         except ConfigError:
             return differ + ["train (the first stage cannot be planned from the stored settings)"]
-        for phase, theirs_plan in zip(self.strategy.phases(0), stored_plan):
-            names = {"epochs": f"{phase.keys.get('epochs', 'train.epochs')} (x train.epoch_scale)",
-                     "milestones": phase.keys.get("milestones", "train.milestones"),
-                     "lr": "train.first_stage_lr" if self.cfg.train.first_stage_lr > 0 else "train.lr"}
-            mine_plan = phase.to_plan()
-            for field, name in names.items():
-                if mine_plan.get(field) != theirs_plan.get(field):
-                    differ.append(f"{name}: the first stage's {field} {mine_plan.get(field)} here, "
-                                  f"{theirs_plan.get(field)} in the base")
-            differ += [f"train (the first stage's {field})" for field in sorted(set(mine_plan) | set(theirs_plan))
-                       if field not in names and mine_plan.get(field) != theirs_plan.get(field)
-                       and f"train.{field}" not in differ]
-        if len(stored_plan) != len(self.strategy.phases(0)):
+        phases = self.strategy.phases(0)
+        if len(phases) != len(stored_plan):
             differ.append("train (the first stage's phases)")
+        lr_key = "train.first_stage_lr" if self.cfg.train.first_stage_lr > 0 else "train.lr"
+        for phase, theirs_plan in zip(phases, stored_plan):
+            key_of = {"epochs": f"{phase.keys.get('epochs', 'train.epochs')} (x train.epoch_scale)",
+                      "milestones": phase.keys.get("milestones", "train.milestones"), "lr": lr_key}
+            mine_plan = phase.to_plan()
+            for field in sorted(set(mine_plan) | set(theirs_plan)):
+                if mine_plan.get(field) != theirs_plan.get(field):
+                    differ.append(f"{key_of.get(field, 'train')}: the first stage's {field} "
+                                  f"{mine_plan.get(field)} here, {theirs_plan.get(field)} in the base")
         return differ
 
     def _prompt_cfg(self) -> dict:
