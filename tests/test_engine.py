@@ -230,6 +230,13 @@ def test_a_base_model_is_judged_by_its_first_stage_not_by_later_stage_settings(p
     assert "train.first_stage_epochs (x train.epoch_scale): the first stage's epochs 2 here, 1 in the base" in capsys.readouterr().err
     assert main(_run_args(two, "ft", tmp_path / "m", first + ["train.margin=0.5", f"base_model={base}"])) != 0
     assert "train.margin" in capsys.readouterr().err
+    # the first-stage scales are judged by the schedule they give, naming the scale
+    assert main(_run_args(two, "ft", tmp_path / "s2", ["train.first_stage_epoch_scale=2",
+                                                       f"base_model={base}"])) != 0
+    assert "(x train.first_stage_epoch_scale): the first stage's epochs" in capsys.readouterr().err
+    assert main(_run_args(two, "ft", tmp_path / "r3", first + ["train.first_stage_lr_scale=3",
+                                                              f"base_model={base}"])) != 0
+    assert "(x train.first_stage_lr_scale): the first stage's lr" in capsys.readouterr().err
 
 
 def test_resume_without_checkpoint_is_an_error(protocol, tmp_path, capsys):

@@ -71,6 +71,32 @@ def test_first_stage_rate_applies_to_the_first_stage_alone():
         FineTune({}, TrainConfig(first_stage_lr=-1.0)).phases(0)
 
 
+def test_first_stage_scales_reach_every_methods_first_stage_and_no_later_one():
+    from lifelongpr.strategies import CCL, FineTune
+
+    cfg = TrainConfig(epochs=60, milestones=[30], lr=1e-3, epoch_scale=0.1, lr_scale=10.0,
+                      first_stage_epoch_scale=0.5, first_stage_lr_scale=3.0)
+    ft = FineTune({}, cfg)
+    assert [(p.epochs, p.milestones) for s in range(3) for p in ft.phases(s)] == [
+        (30, [15]), (6, [3]), (6, [3])]
+    assert [p.lr for s in range(3) for p in ft.phases(s)] == pytest.approx([3e-3, 1e-2, 1e-2])
+    # CCL's own contrastive first stage follows the same scales, on its own recipe
+    ccl = CCL({}, cfg)
+    assert [(p.epochs, p.milestones) for s in (0, 1) for p in ccl.phases(s)] == [
+        (100, [60, 80]), (20, [12, 16])]
+    assert [p.lr for s in (0, 1) for p in ccl.phases(s)] == pytest.approx([0.09, 0.3])
+    two = LifelongPR({}, cfg)
+    assert [(p.epochs, p.lr) for p in two.phases(0)] == [(30, pytest.approx(3e-3))]
+    assert [p.epochs for p in two.phases(1)] == [4, 4]
+    # unset, the first stage follows train.epoch_scale and its recipe's rate
+    plain = FineTune({}, TrainConfig(epochs=60, milestones=[30], epoch_scale=0.1))
+    assert [(p.epochs, p.lr) for p in plain.phases(0)] == [(6, 1e-3)]
+    for key, bad in (("first_stage_epoch_scale", -1.0), ("first_stage_lr_scale", 0.0),
+                     ("first_stage_lr_scale", float("nan"))):
+        with pytest.raises(ConfigError, match=f"train.{key}"):
+            FineTune({}, TrainConfig(**{key: bad})).phases(0)
+
+
 def test_rate_scale_moves_every_later_stage_and_keeps_the_recipes_ratios():
     from lifelongpr.strategies import CCL, FineTune
 

@@ -276,6 +276,13 @@ class TrainConfig:
     # learning rate of the first stage when > 0 (defaults to `lr`): a base model trained at the
     # shipped rate while the later stages of a short schedule move faster
     first_stage_lr: float = 0.0
+    # Multiplies the epochs of every method's first stage instead of `epoch_scale` when > 0 (the
+    # plain first stage that FT, InCloud, Joint and LifelongPR share, and CCL's own contrastive
+    # one), so a short schedule can still train its base model as far as its recall goes
+    first_stage_epoch_scale: float = 0.0
+    # Multiplies the learning rate of every method's first stage (its recipe's rate, or
+    # `first_stage_lr`), as `lr_scale` does for the later stages
+    first_stage_lr_scale: float = 1.0
     batch_size: int = 16
     batch_size_limit: int = 256
     batch_expansion_rate: float = 1.4

@@ -56,7 +56,8 @@ RESUME_FREE_KEYS = {"device", "threads", "train.num_workers", "log"}
 # the train keys that shape a stage's schedule: a base model is compared on the first stage's
 # planned schedule instead (Runner._first_stage_differences)
 SCHEDULE_KEYS = {"epochs", "milestones", "lr", "epoch_scale", "lr_scale", "first_stage_epochs",
-                 "first_stage_milestones", "first_stage_lr"}
+                 "first_stage_milestones", "first_stage_lr", "first_stage_epoch_scale",
+                 "first_stage_lr_scale"}
 
 
 def method_names() -> list[str]:
@@ -611,8 +612,10 @@ class LifelongRun:
         if len(phases) != len(stored_plan):
             differ.append("train (the first stage's phases)")
         lr_key = "train.first_stage_lr" if self.cfg.train.first_stage_lr > 0 else "train.lr"
+        lr_key += " (x train.first_stage_lr_scale)"
         for phase, theirs_plan in zip(phases, stored_plan):
-            key_of = {"epochs": f"{phase.keys.get('epochs', 'train.epochs')} (x train.epoch_scale)",
+            scale_key = phase.keys.get("scale", "train.epoch_scale")
+            key_of = {"epochs": f"{phase.keys.get('epochs', 'train.epochs')} (x {scale_key})",
                       "milestones": phase.keys.get("milestones", "train.milestones"), "lr": lr_key}
             mine_plan = phase.to_plan()
             for field in sorted(set(mine_plan) | set(theirs_plan)):

@@ -134,16 +134,33 @@ class Strategy:
     # ---- hooks -----------------------------------------------------------------------------
 
     def schedule(self, epochs: int, milestones: list[int] | None, epochs_key: str,
-                 milestones_key: str) -> tuple[int, list[int], dict[str, str]]:
+                 milestones_key: str, first_stage: bool = False) -> tuple[int, list[int], dict[str, str]]:
         """A phase's ``(epochs, milestones, keys)``: checked as configured (naming the keys), then
-        scaled by ``train.epoch_scale``."""
+        scaled by ``train.epoch_scale`` (a first stage's by ``train.first_stage_epoch_scale``
+        when that is set)."""
         milestones = list(milestones or [])
         check_schedule(epochs, milestones, epochs_key, milestones_key)
-        scale = self.train_cfg.epoch_scale
+        cfg = self.train_cfg
+        scale_key, scale = "train.epoch_scale", cfg.epoch_scale
         if not scale > 0:
             raise ConfigError(f"train.epoch_scale: expected a number > 0, got {scale}")
+        if not (isinstance(cfg.first_stage_epoch_scale, (int, float))
+                and math.isfinite(cfg.first_stage_epoch_scale) and cfg.first_stage_epoch_scale >= 0):
+            raise ConfigError(f"train.first_stage_epoch_scale: expected a number > 0 (or 0: "
+                              f"train.epoch_scale), got {cfg.first_stage_epoch_scale!r}")
+        if first_stage and cfg.first_stage_epoch_scale > 0:
+            scale_key, scale = "train.first_stage_epoch_scale", cfg.first_stage_epoch_scale
         epochs, milestones = scaled_schedule(epochs, milestones, scale)
-        return epochs, milestones, {"epochs": epochs_key, "milestones": milestones_key}
+        return epochs, milestones, {"epochs": epochs_key, "milestones": milestones_key,
+                                    "scale": scale_key}
+
+    def first_stage_rate(self, lr: float) -> float:
+        """The first stage's learning rate: the recipe's (or ``train.first_stage_lr``) times
+        ``train.first_stage_lr_scale``."""
+        scale = self.train_cfg.first_stage_lr_scale
+        if not (isinstance(scale, (int, float)) and math.isfinite(scale) and scale > 0):
+            raise ConfigError(f"train.first_stage_lr_scale: expected a number > 0, got {scale!r}")
+        return lr * scale
 
     def continual_rate(self, lr):
         """A later stage's learning rate (one rate, or a rate per parameter group): the recipe's
@@ -159,14 +176,16 @@ class Strategy:
         """(epochs, lr milestones, keys) of a plain training stage: the first stage may train
         longer (``train.first_stage_*``)."""
         cfg = self.train_cfg
-        if stage == 0 and cfg.first_stage_epochs > 0:
+        first = stage == 0
+        if first and cfg.first_stage_epochs > 0:
             milestones = cfg.first_stage_milestones
             if milestones is None:
                 return self.schedule(cfg.first_stage_epochs, cfg.milestones, "train.first_stage_epochs",
-                                     "train.milestones")
+                                     "train.milestones", first_stage=True)
             return self.schedule(cfg.first_stage_epochs, milestones, "train.first_stage_epochs",
-                                 "train.first_stage_milestones")
-        return self.schedule(cfg.epochs, cfg.milestones, "train.epochs", "train.milestones")
+                                 "train.first_stage_milestones", first_stage=True)
+        return self.schedule(cfg.epochs, cfg.milestones, "train.epochs", "train.milestones",
+                             first_stage=first)
 
     def phases(self, stage: int) -> list[Phase]:
         """The phases of stage ``stage``. Default (FT, InCloud, Joint, and every method's plain
@@ -178,7 +197,7 @@ class Strategy:
             raise ConfigError(f"train.first_stage_lr: expected a positive rate (or 0: train.lr), "
                               f"got {cfg.first_stage_lr!r}")
         if stage == 0:
-            lr = cfg.first_stage_lr if cfg.first_stage_lr > 0 else cfg.lr
+            lr = self.first_stage_rate(cfg.first_stage_lr if cfg.first_stage_lr > 0 else cfg.lr)
         else:
             lr = self.continual_rate(cfg.lr)
         return [Phase(name="train", epochs=epochs, lr=lr, weight_decay=cfg.weight_decay,

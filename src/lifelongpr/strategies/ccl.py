@@ -97,8 +97,9 @@ class CCL(Strategy):
         cfg, p = self.train_cfg, self.params
         if stage == 0:
             epochs, milestones, keys = self.schedule(p.first_epochs, p.first_milestones,
-                                                     "method.first_epochs", "method.first_milestones")
-            lr = p.first_lr
+                                                     "method.first_epochs", "method.first_milestones",
+                                                     first_stage=True)
+            lr = self.first_stage_rate(p.first_lr)
         else:
             epochs, milestones, keys = self.schedule(p.epochs, p.milestones, "method.epochs",
                                                      "method.milestones")
