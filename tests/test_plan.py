@@ -48,7 +48,11 @@ def test_plan_variants(capsys):
     assert [(p["epochs"], p["lr"], p["optimizer"]) for p in ccl["stages"][0]["phases"]] == [(200, 0.03, "sgd")]
     assert [(p["epochs"], p["lr"], p["milestones"]) for p in ccl["stages"][1]["phases"]] == [(200, 0.03, [120, 160])]
     small = _plan(capsys, "--protocol", "synth-seq1", "--method", "lifelongpr", "--config", "small")
-    assert [p["epochs"] for p in small["stages"][1]["phases"]] == [4, 4]
+    assert [p["epochs"] for p in small["stages"][1]["phases"]] == [6, 6]
+    assert [(p["epochs"], p["milestones"], p["lr"]) for p in small["stages"][0]["phases"]] == [(30, [15], 3e-3)]
+    small_ccl = _plan(capsys, "--protocol", "synth-seq1", "--method", "ccl", "--config", "small")
+    assert [(p["epochs"], p["lr"]) for s in small_ccl["stages"][:2] for p in s["phases"]] == [
+        (100, pytest.approx(0.09)), (30, pytest.approx(0.3))]
     assert small["memory"]["k_total"] == 32
 
 
@@ -73,7 +77,8 @@ def test_build_run_config_layers_as_the_cli():
     cfg = build_run_config("seq1", "lifelongpr", "pointnetvlad", overrides=["memory.tau=8"], config="small")
     assert (cfg.memory.select, cfg.memory.infoq, cfg.memory.tau, cfg.memory.k_total) == ("greedy", True, 8.0, 32)
     assert cfg.train.precision == "auto"  # from configs/backbones/pointnetvlad.yaml
-    assert cfg.train.epoch_scale == 0.1 and cfg.method["prompt_lr"] == 1e-3
+    assert cfg.train.epoch_scale == 0.15 and cfg.method["prompt_lr"] == 1e-3
+    assert (cfg.train.first_stage_epoch_scale, cfg.train.first_stage_lr_scale) == (0.5, 3.0)
 
 
 def test_load_config_of_a_named_method_is_that_method():
