@@ -144,12 +144,13 @@ class Strategy:
         scale_key, scale = "train.epoch_scale", cfg.epoch_scale
         if not scale > 0:
             raise ConfigError(f"train.epoch_scale: expected a number > 0, got {scale}")
-        if not (isinstance(cfg.first_stage_epoch_scale, (int, float))
-                and math.isfinite(cfg.first_stage_epoch_scale) and cfg.first_stage_epoch_scale >= 0):
-            raise ConfigError(f"train.first_stage_epoch_scale: expected a number > 0 (or 0: "
-                              f"train.epoch_scale), got {cfg.first_stage_epoch_scale!r}")
-        if first_stage and cfg.first_stage_epoch_scale > 0:
-            scale_key, scale = "train.first_stage_epoch_scale", cfg.first_stage_epoch_scale
+        if first_stage:
+            # the config loader has checked the type; 0 leaves the first stage to epoch_scale
+            if not (math.isfinite(cfg.first_stage_epoch_scale) and cfg.first_stage_epoch_scale >= 0):
+                raise ConfigError(f"train.first_stage_epoch_scale: expected a number > 0 (or 0: "
+                                  f"train.epoch_scale), got {cfg.first_stage_epoch_scale!r}")
+            if cfg.first_stage_epoch_scale > 0:
+                scale_key, scale = "train.first_stage_epoch_scale", cfg.first_stage_epoch_scale
         epochs, milestones = scaled_schedule(epochs, milestones, scale)
         return epochs, milestones, {"epochs": epochs_key, "milestones": milestones_key,
                                     "scale": scale_key}
@@ -158,7 +159,7 @@ class Strategy:
         """The first stage's learning rate: the recipe's (or ``train.first_stage_lr``) times
         ``train.first_stage_lr_scale``."""
         scale = self.train_cfg.first_stage_lr_scale
-        if not (isinstance(scale, (int, float)) and math.isfinite(scale) and scale > 0):
+        if not (math.isfinite(scale) and scale > 0):  # the config loader has checked the type
             raise ConfigError(f"train.first_stage_lr_scale: expected a number > 0, got {scale!r}")
         return lr * scale
 
