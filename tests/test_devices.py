@@ -92,6 +92,7 @@ def test_deterministic_switch_only_touches_cuda(monkeypatch):
 def test_auto_sparse_backend_by_device(monkeypatch):
     from lifelongpr.errors import LifelongPRError
     from lifelongpr.models import sparse
+    from lifelongpr.models.sparse import registry
 
     assert sparse.backend_for_device(torch.device("cpu")).name == "torch"
     real = sparse.get_backend
@@ -101,13 +102,13 @@ def test_auto_sparse_backend_by_device(monkeypatch):
             raise LifelongPRError("sparse backend 'spconv' is not installed")
         return real(name)
 
-    monkeypatch.setattr(sparse, "get_backend", without_spconv)
+    monkeypatch.setattr(registry, "get_backend", without_spconv)
     assert sparse.backend_for_device(torch.device("cuda")).name == "torch"
 
     class FakeSpconv(sparse.TorchBackend):
         name = "spconv"
 
-    monkeypatch.setattr(sparse, "get_backend", lambda name="torch": FakeSpconv() if name == "spconv" else real(name))
+    monkeypatch.setattr(registry, "get_backend", lambda name="torch": FakeSpconv() if name == "spconv" else real(name))
     assert sparse.backend_for_device(torch.device("cuda")).name == "spconv"
     assert sparse.backend_for_device(torch.device("cpu")).name == "torch"
     assert shipped_config().model.params["backend"] == "auto"

@@ -177,7 +177,7 @@ def _public_minkloc_class():
     import sys
     from pathlib import Path
 
-    import lifelongpr.models.sparse_minkowski  # noqa: F401  (restores collections.Sequence for 0.5.4)
+    import lifelongpr.models.sparse.minkowski_backend  # noqa: F401  (restores collections.Sequence for 0.5.4)
 
     pytest.importorskip("MinkowskiEngine", reason="MinkowskiEngine is not installed "
                                                    "(scripts/install_minkowski.sh builds it)")

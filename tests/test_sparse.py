@@ -6,6 +6,7 @@ import torch.nn.functional as F
 
 from lifelongpr.errors import LifelongPRError
 from lifelongpr.models import sparse as sp
+from lifelongpr.models.sparse import arithmetic
 
 BACKENDS = ["torch"]
 for _name in ("spconv", "minkowski"):  # optional backends join every test when installed
@@ -144,9 +145,9 @@ def test_kernel_maps_are_cached_and_downsampling_shared():
     coarse = cset.downsample(2)
     down = sp.build_kernel_map(cset, coarse, 2, stride=2)
     up = sp.build_kernel_map(coarse, cset, 2, stride=2, transposed=True)
-    assert sp._covers_each_row_once(down, "in") and not sp._covers_each_row_once(down, "out")
-    assert sp._covers_each_row_once(up, "out") and not sp._covers_each_row_once(up, "in")
-    assert not sp._covers_each_row_once(a, "out")  # a submanifold map sums over offsets
+    assert arithmetic._covers_each_row_once(down, "in") and not arithmetic._covers_each_row_once(down, "out")
+    assert arithmetic._covers_each_row_once(up, "out") and not arithmetic._covers_each_row_once(up, "in")
+    assert not arithmetic._covers_each_row_once(a, "out")  # a submanifold map sums over offsets
 
 
 def box_batch(batch=4, points=1024, seed=0):
@@ -179,7 +180,7 @@ def test_backends_agree_on_a_real_batch(other):
 def test_spconv_fixes_are_applied():
     if "spconv" not in BACKENDS:
         pytest.skip("spconv is not installed")
-    from lifelongpr.models import sparse_spconv
+    from lifelongpr.models.sparse import spconv_backend as sparse_spconv
 
     sparse_spconv.apply_cpu_fixes()
     if not torch.cuda.is_available():
@@ -266,12 +267,12 @@ def test_bf16_autocast_close_to_fp32():
 def test_bf16_row_padding_keeps_gradients_and_sizes_recur():
     # under bf16 each offset's rows are padded to a bucket size (oneDNN compiles a kernel per shape):
     # the padding must stay out of the output and of both gradients
-    assert [sp._bucket(n) for n in (5, 16, 17, 100, 1000, 1024, 1025)] == [5, 16, 18, 104, 1024, 1024, 1152]
-    assert all(sp._bucket_floor(n) <= n <= sp._bucket(n) <= n * 1.125 + 1 for n in range(1, 5000))
+    assert [arithmetic._bucket(n) for n in (5, 16, 17, 100, 1000, 1024, 1025)] == [5, 16, 18, 104, 1024, 1024, 1152]
+    assert all(arithmetic._bucket_floor(n) <= n <= arithmetic._bucket(n) <= n * 1.125 + 1 for n in range(1, 5000))
     cset = random_set(grid=16, density=0.4, seed=3)
     km = sp.build_kernel_map(cset, cset, 3)
-    assert any(sp._bucket(e - s) > e - s for _, s, e in km.segments)  # padding really happens
-    assert sp._bucket_floor(len(cset)) < len(cset)                     # and the dense head / tail split
+    assert any(arithmetic._bucket(e - s) > e - s for _, s, e in km.segments)  # padding really happens
+    assert arithmetic._bucket_floor(len(cset)) < len(cset)                     # and the dense head / tail split
     f32 = torch.randn(len(cset), 8).bfloat16().float()
     w32 = (torch.randn(27, 8, 16) * 0.2).bfloat16().float()
     grads = {}

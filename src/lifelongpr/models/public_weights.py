@@ -9,7 +9,7 @@ Formats (the state_dict key layouts, as read from the public repositories):
     ``...norm1.bn.*``, ``...downsample.0.kernel`` / ``downsample.1.bn.*``, ``backbone.conv1x1.<i>.kernel``,
     ``backbone.tconvs.<i>.kernel``, ``pooling.p`` (GeM). A MinkowskiEngine kernel is
     ``(kernel_volume, in, out)`` like ours, but enumerates the offsets x fastest where we run z
-    fastest (:func:`lifelongpr.models.sparse_minkowski.engine_offset_order`); 0.5.x (the public
+    fastest (:func:`lifelongpr.models.sparse.minkowski_backend.engine_offset_order`); 0.5.x (the public
     MinkLoc3D's engine) stores a kernel-size-1 convolution as an ``(in, out)`` matrix, 0.4.x as
     ``(1, in, out)``: both import. ``MinkowskiBatchNorm``
     wraps a ``BatchNorm1d`` named ``bn``. Only the GeM head (``MinkFPN_GeM``, the paper's) maps.
@@ -84,7 +84,7 @@ def read_public_state(path: str | Path) -> dict[str, torch.Tensor]:
 
 def _engine_kernel_to_ours(kernel: torch.Tensor) -> torch.Tensor:
     """A MinkowskiEngine ``(K, in, out)`` kernel with its offsets in our order."""
-    from .sparse_minkowski import engine_offset_order
+    from .sparse.minkowski_backend import engine_offset_order
 
     volume = kernel.shape[0]
     size = round(volume ** (1 / 3))

@@ -31,9 +31,11 @@ from __future__ import annotations
 
 import torch
 
-from ..errors import LifelongPRError
-from .sparse import (KernelMap, SparseBackend, SparseTensor, _pack, build_kernel_map, gather_matmul_scatter,
-                     output_set, register_backend)
+from ...errors import LifelongPRError
+from .arithmetic import gather_matmul_scatter
+from .backends import SparseBackend
+from .coordinates import SparseTensor
+from .kernel_map import KernelMap, build_kernel_map, output_set, pack_kernel_map
 
 try:  # pragma: no cover - depends on the environment
     from spconv.core import ConvAlgo
@@ -99,7 +101,7 @@ def submanifold_map(cset, kernel_size: int, dilation: int = 1) -> KernelMap:
         per[off] = (i, o)
         if mirrored:
             per[kv - 1 - off] = (o, i)
-    return _pack(per, kv, centre, len(cset), len(cset), cset.keys.device)
+    return pack_kernel_map(per, kv, centre, len(cset), len(cset), cset.keys.device)
 
 
 class SpconvBackend(SparseBackend):
@@ -125,5 +127,3 @@ class SpconvBackend(SparseBackend):
             km = build_kernel_map(x.cset, dst, kernel_size, stride, dilation, transposed)
         return SparseTensor(gather_matmul_scatter(x.feats, weight, km), dst)
 
-
-register_backend("spconv", SpconvBackend)

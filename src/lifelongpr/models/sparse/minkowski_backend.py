@@ -26,8 +26,10 @@ from functools import lru_cache
 
 import torch
 
-from ..errors import LifelongPRError
-from .sparse import CoordinateSet, SparseBackend, SparseTensor, output_set, register_backend
+from ...errors import LifelongPRError
+from .backends import SparseBackend
+from .coordinates import CoordinateSet, SparseTensor
+from .kernel_map import output_set
 
 if not hasattr(collections, "Sequence"):  # MinkowskiEngine 0.5.4 on Python >= 3.10
     collections.Sequence = collections.abc.Sequence  # type: ignore[attr-defined]
@@ -94,12 +96,3 @@ class MinkowskiBackend(SparseBackend):  # pragma: no cover - needs MinkowskiEngi
                              ConvolutionMode.DEFAULT, in_key, out_key, manager)
         return SparseTensor(out.index_select(0, out_inverse), dst)
 
-
-if ME is not None:  # pragma: no cover
-    register_backend("minkowski", MinkowskiBackend)
-else:
-    def _unavailable():
-        raise LifelongPRError(
-            f"sparse backend 'minkowski': MinkowskiEngine is not installed ({_IMPORT_ERROR})")
-
-    register_backend("minkowski", _unavailable)
