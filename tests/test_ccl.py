@@ -94,7 +94,7 @@ def test_projection_head_starts_from_the_run_seed_whatever_the_process_drew_befo
     # the head is built with the strategy, before the run seeds its model; a process starts from a
     # random global seed, so without its own seed two runs of one seed began from different heads
     from lifelongpr.config import build_run_config
-    from lifelongpr.engine.runner import create_strategy
+    from lifelongpr.engine.components import create_strategy
 
     def head_weights(seed, global_seed):
         torch.manual_seed(global_seed)

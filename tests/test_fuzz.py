@@ -336,7 +336,7 @@ def test_protocol_yaml(seeds):
 
 def test_config_yaml(seeds):
     from lifelongpr.config import load_config
-    from lifelongpr.engine.runner import create_strategy
+    from lifelongpr.engine.components import create_strategy
 
     _fuzz_file(seeds, "config.yaml", "config YAML", lambda path: create_strategy(load_config(path)))
 

@@ -120,7 +120,7 @@ def test_plugin_strategy_and_backbone_run_from_the_cli(plugin_path, tiny_two_env
 
 
 def test_plugin_names_are_listed_and_found(plugin_path):
-    from lifelongpr.engine.runner import method_names
+    from lifelongpr.engine.components import method_names
     from lifelongpr.models.registry import create_model, model_names
 
     make_distribution(plugin_path, "lifelongpr_toys", """

@@ -123,7 +123,7 @@ def test_shipped_recipe_is_the_papers():
     stage, then 40 + 40 (prompt at 1e-3, backbone at 2e-4), x0.1 at 20 in each phase; 40 epochs at
     1e-3 without the prompt."""
     from lifelongpr.config import build_run_config
-    from lifelongpr.engine.runner import create_strategy
+    from lifelongpr.engine.components import create_strategy
 
     def phases(*overrides):
         cfg = build_run_config("seq1", "lifelongpr", "minkloc3d", overrides=list(overrides))

@@ -9,6 +9,7 @@ document that may drift from it.
 from __future__ import annotations
 
 from ..config import RunConfig, to_dict
+from .components import create_strategy
 
 
 def training_plan(cfg: RunConfig, environments: list[str], protocol_name: str, strategy=None) -> dict:
@@ -16,8 +17,6 @@ def training_plan(cfg: RunConfig, environments: list[str], protocol_name: str, s
     "phases": [...]}], "memory": {...}}``; a first stage taken from ``base_model`` has no phases
     and names the file."""
     if strategy is None:
-        from .runner import create_strategy
-
         strategy = create_strategy(cfg)
     stages = []
     for index, env in enumerate(environments):

@@ -12,7 +12,6 @@ import contextlib
 import dataclasses
 import json
 import logging
-import os
 import time
 from pathlib import Path
 from typing import Sequence
@@ -29,6 +28,7 @@ from .checkpoint import load_checkpoint, load_checkpoint_with_fallback, previous
 from .devices import resolve_device, resolve_precision, set_deterministic
 from .distributed import DistributedContext
 from ..lock import hold_run_directory, remove_stale_temporaries
+from .components import create_run_model, create_strategy
 from .plan import plan_summary, training_plan
 from .signals import interruptible
 from .trainer import Trainer, TrainingDiverged, derive_seed
@@ -58,44 +58,6 @@ RESUME_FREE_KEYS = {"device", "threads", "train.num_workers", "log"}
 SCHEDULE_KEYS = {"epochs", "milestones", "lr", "epoch_scale", "lr_scale", "first_stage_epochs",
                  "first_stage_milestones", "first_stage_lr", "first_stage_epoch_scale",
                  "first_stage_lr_scale"}
-
-
-def method_names() -> list[str]:
-    from ..strategies import strategy_names
-
-    return strategy_names()
-
-
-def create_strategy(cfg: RunConfig):
-    from ..strategies import strategy_class
-
-    name = cfg.method.get("name")
-    cls = strategy_class(name) if isinstance(name, str) else None
-    if cls is None:
-        raise ConfigError(f"method.name: unknown method {name!r} (valid: {', '.join(method_names())})")
-    # a strategy may build modules of its own (CCL's projection head): their initial weights come
-    # from the run's seed, not from the process's random initial seed, and the global generator
-    # is left as it was
-    with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(derive_seed(cfg.seed, 7927))
-        return cls(cfg.method, cfg.train)
-
-
-def create_run_model(cfg: RunConfig, device: torch.device):
-    """The run's model; a backbone its ``model.params`` cannot build is a ConfigError."""
-    from ..errors import LifelongPRError
-    from ..models import create_model
-    from ..models.prompted import PromptedModel
-
-    torch.manual_seed(derive_seed(cfg.seed, 7919))
-    try:
-        backbone = create_model(cfg.model.backbone, **cfg.model.params)
-    except LifelongPRError as exc:
-        raise ConfigError(f"model.params: {exc}") from None
-    except (TypeError, ValueError, KeyError, AssertionError) as exc:
-        raise ConfigError(f"model.params: {cfg.model.backbone} cannot be built with "
-                          f"{cfg.model.params} ({type(exc).__name__}: {exc})") from None
-    return PromptedModel(backbone).to(device)
 
 
 PHASE_OPTIMIZERS = ("adam", "sgd")
