@@ -421,7 +421,7 @@ def _index_array(value: Any, n: int, source: str, what: str) -> np.ndarray:
 def _number(value: Any, source: str, what: str) -> float:
     try:
         out = float(value)
-    except (TypeError, ValueError, OverflowError) as exc:
+    except (TypeError, ValueError, OverflowError):
         raise DataError(f"{source}: {what}: expected a number, got {_short(value)}") from None
     return out
 

@@ -89,7 +89,7 @@ def _first_hits(db: np.ndarray, queries: np.ndarray, truths: list[np.ndarray], k
                 search: str) -> np.ndarray:
     """0-based rank of the first true neighbour among the k nearest, or k when there is none."""
     _, indices = nearest_neighbours(db, queries, k, backend=search)
-    n_db, k_eff = len(db), indices.shape[1]
+    n_db = len(db)
     first = np.full(len(queries), k, dtype=np.int64)
     chunk = max(1, (1 << 24) // n_db)  # bound the (rows, n_db) truth mask
     for start in range(0, len(queries), chunk):

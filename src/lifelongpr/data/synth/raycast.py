@@ -66,7 +66,6 @@ def _ground(origins: np.ndarray, dirs: np.ndarray, water: np.ndarray) -> np.ndar
 
 
 def _box_mesh(boxes: np.ndarray):
-    n = len(boxes)
     sx = np.array([1, -1, -1, 1, 1, -1, -1, 1], dtype=np.float64)
     sy = np.array([1, 1, -1, -1, 1, 1, -1, -1], dtype=np.float64)
     top = np.array([0, 0, 0, 0, 1, 1, 1, 1], dtype=bool)
