@@ -8,8 +8,12 @@
 #   than at the recipe's half: with 4-epoch stages the half leaves 2 epochs at the full rate, too
 #   few to move the model towards a new environment (FT F 2.6 on the former demo data, seed 0;
 #   10.7 with the late drop);
-# - the first stage (the base model every method starts from) 18 epochs, x0.1 at 15, at 3e-3:
-#   the paper's method needs a backbone that starts strong, and FT can only forget what it learned;
+# - the first stage (the base model every method starts from) 36 epochs, x0.1 at 30, at 3e-3:
+#   the paper's method needs a backbone that starts strong, and FT can only forget what it learned.
+#   With 18 epochs the Oxford-like domain gained recall while FT learned the next domains (the base
+#   was under-trained) and FT forgot 4.4 / 6.9 / 6.7 points (seeds 0 / 1 / 2, one thread, FT alone
+#   on the demo's data); with 36 it forgets 20.7 / 14.6 / 15.1. Chosen by FT alone, as the
+#   research setting is;
 # - the later stages at ten times their recipes' rates, every method alike (train.lr_scale: FT
 #   1e-2, LifelongPR's prompt / backbone 1e-2 / 2e-3, the paper's 5:1 kept), in batches of 8 (no
 #   growth), as the research setting (small.yaml) does: a few steps must move the model as far
@@ -23,8 +27,8 @@ backbone: minkloc3d
 methods: [ft, lifelongpr]
 overrides:
   - train.epoch_scale=0.075
-  - train.first_stage_epochs=240
-  - train.first_stage_milestones=[200]
+  - train.first_stage_epochs=480
+  - train.first_stage_milestones=[400]
   - train.milestones=[50]
   - train.batch_size=8
   - train.batch_size_limit=8
