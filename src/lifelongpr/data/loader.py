@@ -35,6 +35,7 @@ import numpy as np
 import torch
 
 from ..errors import ConfigError, DataError
+from .cloud_storage import check_storage, stored_cloud
 
 Reader = Callable[[str], np.ndarray]
 PairKey = tuple[int, int, int]  # (source index, anchor index, positive index)
@@ -117,6 +118,9 @@ class TrainingSource:
     name: str
     tuples: Sequence[Any]
     is_replay: bool = False
+    # how the replay memory keeps these clouds (lifelongpr.data.cloud_storage): each cloud is read
+    # back as the memory would give it, so that replay trains on what a smaller memory holds
+    stored_as: str = "float32"
     positives: list[np.ndarray] = field(init=False, repr=False)
     non_negatives: list[np.ndarray] = field(init=False, repr=False)
     environments: list[str] = field(init=False, repr=False)
@@ -530,10 +534,23 @@ class TrainingSet(torch.utils.data.Dataset):
                  batch_transform: Callable[[torch.Tensor], torch.Tensor] | None = None):
         self.sources = list(sources)
         reader = reader if reader is not None else _default_reader()
-        self.datasets = [TupleDataset(s.tuples, reader=reader, cache=cache) for s in self.sources]
+        self.datasets = [self._dataset(s, reader, cache) for s in self.sources]
         self.offsets = np.concatenate([[0], np.cumsum([len(s) for s in self.sources])]).astype(np.int64)
         self.cloud_transform = cloud_transform
         self.batch_transform = batch_transform
+
+    @staticmethod
+    def _dataset(source: TrainingSource, reader: Reader, cache) -> TupleDataset:
+        if source.stored_as == "float32":
+            return TupleDataset(source.tuples, reader=reader, cache=cache)
+        storage = check_storage(source.stored_as, f"source {source.name!r}: stored_as")
+
+        def read_stored(path):
+            cloud = torch.from_numpy(np.ascontiguousarray(reader(path), dtype=np.float32))
+            return stored_cloud(cloud, storage).numpy()
+
+        # a cache shared with other sources is keyed by path alone: the stored form keeps its own
+        return TupleDataset(source.tuples, reader=read_stored, cache=bool(cache))
 
     @property
     def num_samples(self) -> int:

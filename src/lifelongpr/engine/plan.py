@@ -9,6 +9,8 @@ document that may drift from it.
 from __future__ import annotations
 
 from ..config import RunConfig, to_dict
+from ..data.cloud_storage import memory_bytes
+from ..data.clouds import POINTS_PER_SUBMAP
 from .components import create_strategy
 
 
@@ -31,6 +33,9 @@ def training_plan(cfg: RunConfig, environments: list[str], protocol_name: str, s
     if strategy.uses_memory:
         memory.update(to_dict(cfg.memory))
         memory["replay_fraction"] = strategy.replay_fraction
+        pairs, storage = strategy.memory_layout(cfg.memory.k_total)
+        memory.update(pairs=pairs, storage=storage,
+                      bytes=memory_bytes(pairs, storage, POINTS_PER_SUBMAP))
     return {"protocol": protocol_name, "method": cfg.method.get("name"), "backbone": cfg.model.backbone,
             "epoch_scale": cfg.train.epoch_scale, "stages": stages, "memory": memory}
 
@@ -53,6 +58,8 @@ def plan_summary(plan: dict) -> str:
         lines.append(f"  stage {stage['stage']} {stage['environment']}: " + "; ".join(parts))
     memory = plan["memory"]
     if memory["used"]:
-        lines.append(f"  memory: {memory['k_total']} pairs, select {memory['select']}, forget "
+        lines.append(f"  memory: {memory.get('pairs', memory['k_total'])} pairs"
+                     f"{'' if memory.get('storage', 'float32') == 'float32' else ' in ' + memory['storage']}"
+                     f", select {memory['select']}, forget "
                      f"{memory['forget']}, InfoQ {'on' if memory['infoq'] else 'off'}")
     return "\n".join(lines)

@@ -318,7 +318,8 @@ class LifelongRun:
         cfg, envs = self.cfg, self.protocol.environments
         names = self.protocol.names
         T = len(envs)
-        memory = ReplayMemory(k_total=cfg.memory.k_total)
+        memory_pairs, memory_storage = self.strategy.memory_layout(cfg.memory.k_total)
+        memory = ReplayMemory(k_total=memory_pairs)
         mcfg = cfg.memory
         policy = SelectionPolicy(select=mcfg.select, forget=mcfg.forget, infoq=mcfg.infoq, tau=mcfg.tau,
                                  alpha=mcfg.alpha, gamma=mcfg.gamma, eps=mcfg.eps, d_thr=mcfg.d_thr,
@@ -394,7 +395,8 @@ class LifelongRun:
             else:
                 sources.append(TrainingSource(env.name, tuples_of(stage), is_replay=False))
                 if self.strategy.uses_memory and len(memory) > 0:
-                    sources.append(TrainingSource("replay", memory.replay_tuples(), is_replay=True))
+                    sources.append(TrainingSource("replay", memory.replay_tuples(), is_replay=True,
+                                                  stored_as=memory_storage))
 
             phases = self.strategy.phases(stage)
             from_base = stage == 0 and base_state is not None

@@ -208,6 +208,11 @@ class Strategy:
         """The phases of a stage as ``lifelongpr plan`` prints them."""
         return [phase.to_plan() for phase in self.phases(stage)]
 
+    def memory_layout(self, k_total: int) -> tuple[int, str]:
+        """``(place pairs, storage)`` of the replay memory for ``memory.k_total``: the faithful
+        methods keep ``k_total`` pairs as read (float32, :mod:`lifelongpr.data.cloud_storage`)."""
+        return k_total, "float32"
+
     def extra_modules(self) -> dict[str, nn.Module]:
         """Modules the strategy owns besides the model (CCL's heads); saved in checkpoints."""
         return {}
