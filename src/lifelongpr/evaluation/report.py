@@ -54,7 +54,7 @@ SUMMARY_FILE = "summary.json"
 RUN_IN_PROGRESS_FILES = ("checkpoint.pt", "config.json", "metrics.jsonl")
 METRIC_KEYS = ("mIR@1", "mR@1", "F")
 # order of the methods in tables and legends; others follow alphabetically
-METHOD_ORDER = ("joint", "ft", "finetune", "incloud", "ccl", "lifelongpr")
+METHOD_ORDER = ("joint", "ft", "finetune", "incloud", "ccl", "lifelongpr", "lifelongpr-plus")
 
 
 @dataclass

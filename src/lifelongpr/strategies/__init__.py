@@ -6,9 +6,10 @@ from .finetune import FineTune
 from .incloud import InCloud
 from .joint import Joint
 from .lifelongpr import LifelongPR
+from .lifelongpr_plus import LifelongPRPlus
 
 #: the shipped methods; plugins add theirs through lifelongpr.plugins (see strategy_class)
-STRATEGIES = {cls.name: cls for cls in (FineTune, InCloud, CCL, Joint, LifelongPR)}
+STRATEGIES = {cls.name: cls for cls in (FineTune, InCloud, CCL, Joint, LifelongPR, LifelongPRPlus)}
 
 
 def strategy_names() -> list[str]:
@@ -28,4 +29,4 @@ def strategy_class(name: str) -> type[Strategy] | None:
 
 
 __all__ = ["STRATEGIES", "Phase", "StageContext", "Strategy", "FineTune", "InCloud", "CCL", "Joint",
-           "LifelongPR", "strategy_class", "strategy_names"]
+           "LifelongPR", "LifelongPRPlus", "strategy_class", "strategy_names"]

@@ -109,6 +109,10 @@ class LifelongPR(Strategy):
 
     def batch_loss(self, ctx: StageContext, phase: Phase, batch, epoch: int):
         embeddings = ctx.model(batch.clouds, use_prompt=phase.use_prompt)
+        return self.loss_of(ctx, phase, batch, epoch, embeddings)
+
+    def loss_of(self, ctx: StageContext, phase: Phase, batch, epoch: int, embeddings: torch.Tensor):
+        """The triplet loss of the batch plus the distillation of its replayed half."""
         loss, stats = self.triplet_term(embeddings, batch)
         replay = batch.is_replay
         if ctx.teacher is not None and self.params.lambda_kd > 0 and int(replay.sum()) >= 3:

@@ -1,0 +1,39 @@
+#!/usr/bin/env bash
+# lifelongpr-plus against the faithful method, MinkLoc3D, synth-seq1 and synth-seq2, 5 seeds, and
+# its parts one at a time (the ablation the variant is judged by). Every run starts from the
+# head-to-head batch's plain first stage of its seed (ft-seedS/stage_0.pt, as lifelongpr there),
+# so the runs differ only from the second environment on and pair with the head-to-head's
+# lifelongpr-seedS in one report. Resumable run by run.
+#   bash experiments/plus.sh [OUT] [SEEDS] [PROTOCOLS] [ROWS]
+set -euo pipefail
+. "$(dirname "$0")/base_model.sh"
+out=${1:-results/plus}
+seeds=${2:-"0 1 2 3 4"}
+protocols=${3:-"synth-seq1 synth-seq2"}
+rows=${4:-"plus plus-float16 plus-teacher-prompt"}
+h2h=${H2H:-results/head_to_head}
+settings() {  # the --set overrides of a row, on top of the shipped lifelongpr-plus settings
+  case $1 in
+    plus) ;;                                                     # int8 replay: 3.99x the pairs
+    plus-float16) echo "method.replay_storage=float16" ;;        # 2x the pairs
+    plus-float32) echo "method.replay_storage=float32" ;;        # the faithful memory (a check)
+    plus-teacher-prompt) echo "method.teacher_prompt=true" ;;
+    plus-infonce-*) echo "method.infonce_weight=${1#plus-infonce-}" ;;
+    *) echo "plus.sh: unknown row $1" >&2; exit 2 ;;
+  esac
+}
+for protocol in $protocols; do
+  lifelongpr generate --protocol "$protocol" --scale small --seed 0 --out "data/$protocol"
+  for seed in $seeds; do
+    for row in $rows; do
+      sets=(--set "name=$row")
+      for s in $(settings "$row"); do sets+=(--set "$s"); done
+      shared_base "$out/$protocol/$row-seed$seed" "$h2h/$protocol/ft-seed$seed/stage_0.pt"
+      lifelongpr run --protocol "data/$protocol/protocol.yaml" --method lifelongpr-plus --backbone minkloc3d \
+        --config configs/experiments/small.yaml --seed "$seed" --quiet \
+        --out "$out/$protocol/$row-seed$seed" "${sets[@]}" "${shared[@]}"
+    done
+  done
+  # with the faithful method's runs of the same seeds, so that summary.json pairs them
+  lifelongpr report "$out/$protocol" "$h2h/$protocol" --out "$out/$protocol/report"
+done

@@ -1,0 +1,36 @@
+# lifelongpr-plus: LifelongPR (configs/methods/lifelongpr.yaml, every setting kept) with a replay
+# memory of the same size in bytes that keeps its clouds in int8 (3.99x the place pairs), and an
+# optional in-batch InfoNCE term. Its parts are measured one at a time (docs/results.md).
+method:
+  name: lifelongpr-plus
+  lambda_kd: 110.0
+  relaxation: true
+  prompt: true
+  training_strategy: two-stage
+  prompt_epochs: 40
+  backbone_epochs: 40
+  epochs: 40          # the one phase without the prompt, and one-stage's
+  prompt_lr: 0.001
+  backbone_lr: 0.0002
+  lr: 0.001           # without the prompt
+  weight_decay: 0.001 # the paper gives none; the release's optimisers use 1e-3
+  num_prompts: 64
+  prompt_width: 8
+  teacher_prompt: false
+  # the variant's own settings (strategies/lifelongpr_plus.py); the values above and the memory
+  # section below are the faithful method's (tests/test_lifelongpr_plus.py keeps them equal)
+  replay_storage: int8      # float32 | float16 | int8: how the memory keeps its clouds
+  memory_budget_bytes: 0    # 0: memory.k_total place pairs of float32 clouds, the faithful size
+  infonce_weight: 0.0       # an in-batch InfoNCE term beside the triplet loss (0: off)
+  infonce_temperature: 0.1
+memory:
+  k_total: 256
+  select: greedy
+  forget: greedy
+  infoq: true
+  tau: 4.0
+  alpha: 4.0
+  gamma: 0.2
+  eps: 1.0e-6
+  d_thr: 1000.0
+  diversity: spatial+feature

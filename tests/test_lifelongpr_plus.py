@@ -1,0 +1,158 @@
+"""lifelongpr-plus: replay storage formats and their bytes, the in-batch InfoNCE term, the variant's
+settings, and that with its parts switched off it is the faithful method, run for run."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+import yaml
+from conftest import run_arguments
+
+from lifelongpr.cli import main
+from lifelongpr.config import PACKAGE_CONFIG_DIR, TrainConfig
+from lifelongpr.data.cloud_storage import bytes_per_cloud, memory_bytes, pairs_in_budget, stored_cloud
+from lifelongpr.data.loader import TrainingSet, TrainingSource
+from lifelongpr.errors import ConfigError
+from lifelongpr.losses.pair_contrastive import pair_info_nce
+from lifelongpr.strategies import LifelongPRPlus, strategy_class
+
+
+def _cloud(n=4096, seed=0):
+    return torch.rand(n, 3, generator=torch.Generator().manual_seed(seed)) * 2 - 1
+
+
+def test_bytes_of_each_storage_format():
+    assert bytes_per_cloud("float32", 4096) == 4096 * 12
+    assert bytes_per_cloud("float16", 4096) == 4096 * 6
+    assert bytes_per_cloud("int8", 4096) == 4096 * 3 + 24  # the per-axis centre and half-range
+    budget = memory_bytes(256, "float32", 4096)
+    assert budget == 256 * 2 * 4096 * 12
+    assert pairs_in_budget(budget, "float32", 4096) == 256
+    assert pairs_in_budget(budget, "float16", 4096) == 512
+    assert pairs_in_budget(budget, "int8", 4096) == 1022
+    assert memory_bytes(1022, "int8", 4096) <= budget < memory_bytes(1023, "int8", 4096)
+    with pytest.raises(ConfigError, match="float32, float16, int8"):
+        bytes_per_cloud("bf16", 4096)
+
+
+def test_stored_clouds_come_back_within_the_formats_error():
+    cloud = _cloud()
+    assert torch.equal(stored_cloud(cloud, "float32"), cloud)
+    half = stored_cloud(cloud, "float16")
+    assert 0 < (half - cloud).abs().max() <= 2 ** -11
+    small = stored_cloud(cloud, "int8")
+    extent = (cloud.max(0).values - cloud.min(0).values) / 2
+    error = (small - cloud).abs().max(0).values
+    assert bool((error > 0).all()) and bool((error <= extent / 254 + 1e-6).all())
+    assert small.dtype == torch.float32 and small.shape == cloud.shape
+    # a flat axis (all points at one height) neither divides by zero nor moves
+    flat = cloud.clone()
+    flat[:, 2] = 0.25
+    assert torch.allclose(stored_cloud(flat, "int8")[:, 2], torch.full((4096,), 0.25))
+
+
+class _Record:
+    def __init__(self, i, path):
+        self.id, self.timestamp, self.path = i, i, path
+        self.positives, self.non_negatives = np.array([1 - i]), np.array([0, 1])
+        self.position = np.zeros(2)
+
+
+def test_replayed_clouds_are_read_as_the_memory_keeps_them():
+    clouds = {"a": _cloud(seed=1).numpy(), "b": _cloud(seed=2).numpy()}
+    records = [_Record(0, "a"), _Record(1, "b")]
+    sources = [TrainingSource("new", records), TrainingSource("replay", records, is_replay=True, stored_as="int8")]
+    train_set = TrainingSet(sources, reader=lambda path: clouds[path])
+    new, replayed = train_set[(0, 0, 1)]["clouds"], train_set[(1, 0, 1)]["clouds"]
+    assert torch.equal(new[0], torch.from_numpy(clouds["a"]))
+    assert torch.equal(replayed[0], stored_cloud(torch.from_numpy(clouds["a"]), "int8"))
+    assert not torch.equal(replayed[0], new[0])
+    with pytest.raises(ConfigError, match="stored_as"):
+        TrainingSet([TrainingSource("replay", records, is_replay=True, stored_as="int4")],
+                    reader=lambda path: clouds[path])
+
+
+def test_pair_info_nce_by_hand():
+    e = torch.tensor([[1.0, 0.0], [0.8, 0.6], [0.0, 1.0], [-0.6, 0.8]])
+    pair_index = torch.tensor([1, 0, 3, 2])
+    negatives = torch.tensor([[0, 0, 1, 1], [0, 0, 1, 1], [1, 1, 0, 0], [1, 1, 0, 0]], dtype=torch.bool)
+    t = 0.5
+    z = torch.nn.functional.normalize(e, dim=1)
+    expected = 0.0
+    for i in range(4):
+        pos = float(z[i] @ z[pair_index[i]]) / t
+        negs = [float(z[i] @ z[j]) / t for j in range(4) if negatives[i, j]]
+        expected += -(pos - math.log(math.exp(pos) + sum(math.exp(v) for v in negs)))
+    assert float(pair_info_nce(e, pair_index, negatives, t)) == pytest.approx(expected / 4, rel=1e-6)
+    # no negative anywhere: zero, and backward still works
+    x = e.clone().requires_grad_(True)
+    loss = pair_info_nce(x, pair_index, torch.zeros(4, 4, dtype=torch.bool))
+    loss.backward()
+    assert float(loss) == 0.0 and x.grad is not None
+    with pytest.raises(ValueError, match="temperature"):
+        pair_info_nce(e, pair_index, negatives, 0.0)
+
+
+def test_memory_layout_keeps_the_faithful_bytes():
+    train = TrainConfig()
+    plus = LifelongPRPlus({}, train)
+    assert plus.memory_layout(256) == (1022, "int8")
+    assert plus.memory_layout(32) == (127, "int8")
+    assert LifelongPRPlus({"replay_storage": "float32"}, train).memory_layout(32) == (32, "float32")
+    assert LifelongPRPlus({"replay_storage": "float16"}, train).memory_layout(32) == (64, "float16")
+    assert strategy_class("lifelongpr")({}, train).memory_layout(32) == (32, "float32")
+    assert LifelongPRPlus({"memory_budget_bytes": 2 * 12312}, train).memory_layout(32) == (1, "int8")
+
+
+@pytest.mark.parametrize("params, key", [
+    ({"memory_budget_bytes": 1000}, "method.memory_budget_bytes"),
+    ({"memory_budget_bytes": -1}, "method.memory_budget_bytes"),
+    ({"replay_storage": "int4"}, "method.replay_storage"),
+    ({"infonce_weight": -0.5}, "method.infonce_weight"),
+    ({"infonce_temperature": 0.0}, "method.infonce_temperature"),
+    ({"infonce_wieght": 1.0}, "infonce_wieght"),
+])
+def test_bad_settings_name_their_key(params, key):
+    with pytest.raises(ConfigError, match=key):
+        LifelongPRPlus(params, TrainConfig()).memory_layout(32)
+
+
+def test_shipped_settings_are_the_faithful_methods_plus_its_own():
+    methods = PACKAGE_CONFIG_DIR / "methods"
+    faithful = yaml.safe_load((methods / "lifelongpr.yaml").read_text())
+    plus = yaml.safe_load((methods / "lifelongpr-plus.yaml").read_text())
+    assert plus["memory"] == faithful["memory"]
+    own = {"name", "replay_storage", "memory_budget_bytes", "infonce_weight", "infonce_temperature"}
+    assert {k: v for k, v in plus["method"].items() if k not in own} == \
+        {k: v for k, v in faithful["method"].items() if k != "name"}
+
+
+SHORT = ["method.prompt_epochs=1", "method.backbone_epochs=1"]  # the recipe's 40 + 40
+
+
+def _results(out):
+    return json.loads((out / "results.json").read_text())
+
+
+def test_switched_off_it_is_the_faithful_method(tiny_two_env, tmp_path):
+    faithful, plus = tmp_path / "faithful", tmp_path / "plus"
+    assert main(run_arguments(tiny_two_env, "lifelongpr", faithful, extra=SHORT) + ["--quiet"]) == 0
+    assert main(run_arguments(tiny_two_env, "lifelongpr-plus", plus,
+                              extra=SHORT + ["method.replay_storage=float32"]) + ["--quiet"]) == 0
+    assert _results(plus)["recall_matrix"] == _results(faithful)["recall_matrix"]
+
+
+def test_int8_memory_holds_four_times_the_pairs(tiny_two_env, tmp_path):
+    out = tmp_path / "plus"
+    assert main(run_arguments(tiny_two_env, "lifelongpr-plus", out,
+                              extra=SHORT + ["method.infonce_weight=0.5"]) + ["--quiet"]) == 0
+    results = _results(out)
+    memory = results["plan"]["memory"]
+    assert (memory["k_total"], memory["pairs"], memory["storage"]) == (8, 31, "int8")
+    assert memory["bytes"] <= memory_bytes(8, "float32", 4096)
+    assert results["status"] == "finished"
+    logged = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    assert any("infonce" in row for row in logged if row.get("stage") == 1)
+    assert not any("infonce" in row for row in logged if row.get("stage") == 0)  # the shared base
