@@ -13,7 +13,8 @@ import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from ..config import from_dict, read_yaml, resolve_config_file
+from ..config import read_yaml, resolve_config_file
+from ..typed_mappings import from_dict
 from ..errors import ConfigError, LifelongPRError
 from .clouds import safe_is_file
 

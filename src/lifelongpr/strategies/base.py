@@ -17,7 +17,7 @@ from typing import Any, Callable
 import torch
 from torch import nn
 
-from ..config import from_dict
+from ..typed_mappings import from_dict
 from ..errors import ConfigError
 
 
