@@ -42,14 +42,19 @@ def _origin() -> str:
     return "the running program"
 
 
+# kind -> the names lifelongpr ships: each registry declares its own when it is imported
+# (lifelongpr.models.registry, lifelongpr.strategies), so this module imports neither of them
+_shipped: dict[str, tuple[str, ...]] = {"model": (), "strategy": ()}
+
+
+def declare_shipped(kind: str, names) -> None:
+    """Called by a registry of ``kind`` at import: names a plugin may not take."""
+    _shipped[kind] = tuple(names)
+
+
 def _builtin_names(kind: str) -> tuple[str, ...]:
-    if kind == "model":
-        from .models.registry import MODEL_NAMES
-
-        return MODEL_NAMES
-    from .strategies import STRATEGIES
-
-    return tuple(STRATEGIES)
+    _base_class(kind)  # imports the kind's package, and with it the registry that declares them
+    return _shipped[kind]
 
 
 def _base_class(kind: str) -> type:

@@ -19,6 +19,7 @@ import inspect
 import torch
 
 from ..errors import CheckpointError, ConfigError, LifelongPRError
+from ..plugins import declare_shipped, registered, registered_names
 from .base import Backbone
 
 #: registry name -> (module, class)
@@ -28,12 +29,11 @@ _MODELS = {
     "patchaugnet": ("lifelongpr.models.patchaugnet", "PatchAugNet"),
 }
 MODEL_NAMES: tuple[str, ...] = tuple(_MODELS)
+declare_shipped("model", MODEL_NAMES)
 
 
 def model_names() -> list[str]:
     """The shipped backbones, then those registered by plugins."""
-    from ..plugins import registered_names
-
     return list(MODEL_NAMES) + registered_names("model")
 
 
@@ -42,8 +42,6 @@ def model_class(name: str) -> type[Backbone]:
     if name in _MODELS:
         module, cls = _MODELS[name]
         return getattr(importlib.import_module(module), cls)
-    from ..plugins import registered
-
     found = registered("model", name)
     if found is None:
         raise LifelongPRError(f"unknown model {name!r}; valid models: {', '.join(model_names())}")

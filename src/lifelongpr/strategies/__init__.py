@@ -1,5 +1,6 @@
 """Continual-learning strategies, one per file, as hooks on the shared trainer."""
 
+from ..plugins import declare_shipped, registered, registered_names
 from .base import Phase, StageContext, Strategy
 from .ccl import CCL
 from .finetune import FineTune
@@ -10,12 +11,11 @@ from .lifelongpr_plus import LifelongPRPlus
 
 #: the shipped methods; plugins add theirs through lifelongpr.plugins (see strategy_class)
 STRATEGIES = {cls.name: cls for cls in (FineTune, InCloud, CCL, Joint, LifelongPR, LifelongPRPlus)}
+declare_shipped("strategy", STRATEGIES)
 
 
 def strategy_names() -> list[str]:
     """The shipped methods, then those registered by plugins."""
-    from ..plugins import registered_names
-
     return sorted(STRATEGIES) + registered_names("strategy")
 
 
@@ -23,8 +23,6 @@ def strategy_class(name: str) -> type[Strategy] | None:
     """The strategy class of method ``name`` (a plugin's, read on first use), or None."""
     if name in STRATEGIES:
         return STRATEGIES[name]
-    from ..plugins import registered
-
     return registered("strategy", name)
 
 
