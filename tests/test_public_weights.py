@@ -10,7 +10,8 @@ import torch
 
 from lifelongpr.cli import main
 from lifelongpr.errors import CheckpointError
-from lifelongpr.models.public_weights import import_public_weights, map_public_state, read_public_state
+from lifelongpr.models.imported import import_public_weights
+from lifelongpr.models.public_weights import map_public_state, read_public_state
 from lifelongpr.models.registry import create_model
 
 

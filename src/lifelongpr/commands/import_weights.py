@@ -23,7 +23,8 @@ def add_arguments(parser) -> None:
 
 def run(args) -> int:
     from ..errors import CheckpointError
-    from ..models.public_weights import BACKBONE_OF_FORMAT, import_public_weights, save_imported_model
+    from ..models.imported import import_public_weights, save_imported_model
+    from ..models.public_weights import BACKBONE_OF_FORMAT
 
     out = Path(args.out)
     if out.exists() and not args.overwrite:

@@ -39,7 +39,6 @@ from typing import Mapping
 import torch
 
 from ..errors import CheckpointError
-from .registry import create_model, model_spec
 
 FORMATS = ("minkloc3d", "incloud", "lifelongpr", "pointnetvlad")
 BACKBONE_OF_FORMAT = {"minkloc3d": "minkloc3d", "incloud": "minkloc3d", "lifelongpr": "minkloc3d",
@@ -179,27 +178,4 @@ def load_weights_into(model: torch.nn.Module, weights) -> None:
     model.load_state_dict(map_public_state(state, fmt, model, source))
 
 
-def import_public_weights(path: str | Path, fmt: str, **model_cfg):
-    """Our backbone with the released weights in ``path`` loaded (``fmt``: see :data:`FORMATS`)."""
-    if fmt not in FORMATS:
-        raise CheckpointError(f"--format {fmt!r}: expected one of {', '.join(FORMATS)}")
-    model = create_model(BACKBONE_OF_FORMAT[fmt], **model_cfg)
-    model.load_state_dict(map_public_state(read_public_state(path), fmt, model, str(path)))
-    return model.eval()
-
-
-def save_imported_model(model, out: str | Path, fmt: str, source: str | Path) -> None:
-    """Write ``model`` as a ``model.pt`` that ``eval``, ``query`` and ``base_model=`` read."""
-    from ..engine.checkpoint import save_checkpoint
-    from .prompted import PromptedModel
-
-    wrapped = PromptedModel(model)
-    save_checkpoint(Path(out), {
-        "kind": "model", "model": model_spec(model), "state": wrapped.state_dict(), "prompt": None,
-        "environments": [], "protocol": None, "method": None, "config": {},
-        "imported": {"format": fmt, "file": str(source)},
-    })
-
-
-__all__ = ["FORMATS", "BACKBONE_OF_FORMAT", "read_public_state", "map_public_state", "load_weights_into",
-           "import_public_weights", "save_imported_model"]
+__all__ = ["FORMATS", "BACKBONE_OF_FORMAT", "read_public_state", "map_public_state", "load_weights_into"]
