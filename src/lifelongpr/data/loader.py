@@ -521,6 +521,18 @@ def collate_pairs(pairs: Sequence[PairKey], datasets: Mapping[str, TupleDataset]
     return _collate(sources, items, cloud_transform, batch_transform)
 
 
+class _StoredReader:
+    """A reader that gives each cloud back as a replay memory of ``storage`` keeps it (a class,
+    not a closure, so that data-loader worker processes can receive it)."""
+
+    def __init__(self, reader: Reader, storage: str) -> None:
+        self.reader, self.storage = reader, storage
+
+    def __call__(self, path: str) -> np.ndarray:
+        cloud = torch.from_numpy(np.ascontiguousarray(self.reader(path), dtype=np.float32))
+        return stored_cloud(cloud, self.storage).numpy()
+
+
 class TrainingSet(torch.utils.data.Dataset):
     """The sources' clouds, indexed by pair keys, with the collation into :class:`Batch`.
 
@@ -544,13 +556,8 @@ class TrainingSet(torch.utils.data.Dataset):
         if source.stored_as == "float32":
             return TupleDataset(source.tuples, reader=reader, cache=cache)
         storage = check_storage(source.stored_as, f"source {source.name!r}: stored_as")
-
-        def read_stored(path):
-            cloud = torch.from_numpy(np.ascontiguousarray(reader(path), dtype=np.float32))
-            return stored_cloud(cloud, storage).numpy()
-
         # a cache shared with other sources is keyed by path alone: the stored form keeps its own
-        return TupleDataset(source.tuples, reader=read_stored, cache=bool(cache))
+        return TupleDataset(source.tuples, reader=_StoredReader(reader, storage), cache=bool(cache))
 
     @property
     def num_samples(self) -> int:
