@@ -58,8 +58,7 @@ def plan_summary(plan: dict) -> str:
         lines.append(f"  stage {stage['stage']} {stage['environment']}: " + "; ".join(parts))
     memory = plan["memory"]
     if memory["used"]:
-        lines.append(f"  memory: {memory.get('pairs', memory['k_total'])} pairs"
-                     f"{'' if memory.get('storage', 'float32') == 'float32' else ' in ' + memory['storage']}"
-                     f", select {memory['select']}, forget "
+        stored = "" if memory["storage"] == "float32" else f" in {memory['storage']}"
+        lines.append(f"  memory: {memory['pairs']} pairs{stored}, select {memory['select']}, forget "
                      f"{memory['forget']}, InfoQ {'on' if memory['infoq'] else 'off'}")
     return "\n".join(lines)
