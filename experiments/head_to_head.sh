@@ -17,10 +17,10 @@ for protocol in $protocols; do
     # ft trains the base model (first stage) that incloud, joint and lifelongpr start from, as the
     # paper starts every method from one backbone trained on the first environment; ccl trains
     # its first stage with its own contrastive objective
-    base="$out/$protocol/ft-seed$seed/stage_0.pt"
+    mapfile -t bases < <(plain_bases "$out/$protocol" "$seed")
     for method in $methods; do
       shared=()
-      case $method in incloud|joint|lifelongpr) shared_base "$out/$protocol/$method-seed$seed" "$base" ;; esac
+      case $method in incloud|joint|lifelongpr) shared_base "$out/$protocol/$method-seed$seed" "${bases[@]}" ;; esac
       lifelongpr run --protocol "data/$protocol/protocol.yaml" --method "$method" --backbone minkloc3d \
         --config configs/experiments/small.yaml --seed "$seed" --quiet \
         --out "$out/$protocol/$method-seed$seed" "${shared[@]}"

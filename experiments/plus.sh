@@ -28,7 +28,8 @@ for protocol in $protocols; do
     for row in $rows; do
       sets=(--set "name=$row")
       for s in $(settings "$row"); do sets+=(--set "$s"); done
-      shared_base "$out/$protocol/$row-seed$seed" "$h2h/$protocol/ft-seed$seed/stage_0.pt"
+      mapfile -t bases < <(plain_bases "$h2h/$protocol" "$seed")
+      shared_base "$out/$protocol/$row-seed$seed" "${bases[@]}"
       lifelongpr run --protocol "data/$protocol/protocol.yaml" --method lifelongpr-plus --backbone minkloc3d \
         --config configs/experiments/small.yaml --seed "$seed" --quiet \
         --out "$out/$protocol/$row-seed$seed" "${sets[@]}" "${shared[@]}"

@@ -11,15 +11,15 @@ from pathlib import Path
 SCRIPT = Path(__file__).resolve().parents[1] / "experiments" / "base_model.sh"
 
 
-def _shared(run: Path, base: Path) -> list[str]:
+def _shared(run: Path, *bases: Path) -> list[str]:
     # the helper calls `python`: the interpreter running the tests stands in for it
     bindir = run.parent / "bin"
     bindir.mkdir(exist_ok=True)
     if not (bindir / "python").exists():
         (bindir / "python").symlink_to(sys.executable)
     out = subprocess.run(
-        ["bash", "-c", f'. "{SCRIPT}"; shared_base "$1" "$2"; printf "%s\\n" "${{shared[@]}}"',
-         "bash", str(run), str(base)],
+        ["bash", "-c", f'. "{SCRIPT}"; shared_base "$@"; printf "%s\\n" "${{shared[@]}}"',
+         "bash", str(run), *map(str, bases)],
         check=True, capture_output=True, text=True, env={**os.environ, "PATH": f"{bindir}{os.pathsep}{os.environ['PATH']}"})
     return [line for line in out.stdout.splitlines() if line]
 
@@ -38,3 +38,19 @@ def test_a_run_shares_the_base_when_it_exists_and_keeps_what_it_recorded(tmp_pat
     (run / "config.json").write_text(json.dumps({"config": {"base_model": "results/x/stage_0.pt"}}))
     base.unlink()
     assert _shared(run, base) == ["--set", "base_model=results/x/stage_0.pt"]
+
+
+def test_a_missing_base_falls_back_to_the_first_sibling_that_has_one(tmp_path):
+    out = subprocess.run(["bash", "-c", f'. "{SCRIPT}"; plain_bases "$1" 3', "bash", str(tmp_path)],
+                         check=True, capture_output=True, text=True).stdout.split()
+    assert out == [str(tmp_path / f"{m}-seed3" / "stage_0.pt") for m in ("ft", "incloud", "joint", "lifelongpr")]
+    bases = [Path(p) for p in out]
+    run = tmp_path / "lifelongpr-seed3"
+    assert _shared(run, *bases) == []
+    for base in bases[2:]:  # joint's and lifelongpr's, not ft's or incloud's
+        base.parent.mkdir()
+        base.write_bytes(b"x")
+    assert _shared(run, *bases) == ["--set", f"base_model={bases[2]}"]
+    bases[0].parent.mkdir()
+    bases[0].write_bytes(b"x")
+    assert _shared(run, *bases) == ["--set", f"base_model={bases[0]}"]
