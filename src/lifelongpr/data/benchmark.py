@@ -12,7 +12,7 @@ Training pickles come in two flavours (REFERENCE.md section 1), both read by
 * MinkLoc3D / InCloud / LifelongPR: ``{i: TrainingTuple(id, timestamp, rel_scan_filepath,
   positives, non_negatives, position)}`` pickled as ``datasets.oxford.TrainingTuple``, a plain class
   whose ``__init__`` stores its arguments as attributes; the pickle holds the class name and the
-  instance ``__dict__``. We never import that module: the name maps to :class:`_PickledTrainingTuple`,
+  instance ``__dict__``. We never import that module: the name maps to :class:`PickledTrainingTuple`,
   a stand-in that only records the state.
 
 Entries without positives (PointNetVLAD's ``construct_query_dict`` writes them for isolated submaps)
@@ -30,31 +30,27 @@ Evaluation pickles (:func:`load_evaluation_sets`):
   one run in chronological order; no query pickle. Our writer uses the same layout (a one-element list
   of such a dict is accepted too).
 
-Paths stored in pickles are resolved under ``root`` (default: the pickle's folder): a relative path is
-joined to ``root``; an absolute path from another machine (``/home/someone/benchmark_datasets/oxford/
-run/pointcloud_20m/123.bin``) is resolved by the longest suffix of its components that exists under
-``root``. With ``check_files=False`` a path that cannot be found is returned joined to ``root``
-(relative) or unchanged (absolute) instead of raising.
+Paths stored in pickles are resolved under ``root`` (default: the pickle's folder) by
+:mod:`.stored_paths`. With ``check_files=False`` a path that cannot be found is returned joined to
+``root`` (relative) or unchanged (absolute) instead of raising.
 
-Pickles are code: :func:`safe_load_pickle` is the only pickle reader of the package. It resolves only
-the globals needed for numpy arrays and scalars, plain containers and the TrainingTuple stand-in;
-any other global raises :class:`UnsafePickleError` before anything is called.
+Pickles are code: every one is read through :func:`.safe_pickle.safe_load_pickle`, the package's
+only pickle reader (an allow-list unpickler).
 """
 
 from __future__ import annotations
 
-import io
 import logging
-import pickle
-import re
 from dataclasses import dataclass
-from pathlib import Path, PurePosixPath, PureWindowsPath
+from pathlib import PurePosixPath
 from typing import Any, Literal, Optional, Sequence
 
 import numpy as np
 
 from ..errors import DataError
-from .clouds import PathLike, atomic_open, safe_is_file
+from .clouds import PathLike
+from .safe_pickle import PickledTrainingTuple, UnsafePickleError, dump_pickle, safe_load_pickle
+from .stored_paths import PathResolver, default_root, relative_to_root
 
 log = logging.getLogger(__name__)
 
@@ -113,283 +109,6 @@ class EvaluationSets:
     database: list[EvaluationRun]
     queries: Optional[list[EvaluationRun]] = None
     true_neighbours: Optional[list[list[dict[int, np.ndarray]]]] = None
-
-
-# --------------------------------------------------------------------------------------------
-# allow-list unpickler
-# --------------------------------------------------------------------------------------------
-
-
-class UnsafePickleError(DataError):
-    """A pickle refers to a global outside the allow-list (it could run code on load)."""
-
-
-class _PickledTrainingTuple:
-    """Stand-in for ``datasets.oxford.TrainingTuple``: records the pickled state, runs nothing."""
-
-    __slots__ = ("state", "args")
-
-    def __init__(self, *args: Any, **kwargs: Any) -> None:
-        # Reached only if a pickle calls the class (REDUCE); keep the arguments as data.
-        names = ("id", "timestamp", "rel_scan_filepath", "positives", "non_negatives", "position")
-        self.args = args
-        self.state = dict(zip(names, args))
-        self.state.update(kwargs)
-
-    def __setstate__(self, state: Any) -> None:
-        if isinstance(state, tuple) and len(state) == 2:  # (dict state, slot state)
-            merged: dict = {}
-            for part in state:
-                if part is not None:
-                    if not isinstance(part, dict):
-                        raise pickle.UnpicklingError("TrainingTuple state must be a dict")
-                    merged.update(part)
-            state = merged
-        if not isinstance(state, dict):
-            raise pickle.UnpicklingError(f"TrainingTuple state must be a dict, got {type(state).__name__}")
-        if not hasattr(self, "state"):
-            self.state = {}
-            self.args = ()
-        self.state.update(state)
-
-
-class _Sealed:
-    """A Python function handed to the unpickler without its mutable attributes.
-
-    A pickle's BUILD opcode can set attributes on any object it holds (``__defaults__`` of a plain
-    function, say); this wrapper has no ``__dict__`` and refuses state, so the allow-listed helpers
-    cannot be altered by a pickle.
-    """
-
-    __slots__ = ("_fn",)
-
-    def __init__(self, fn: Any) -> None:
-        object.__setattr__(self, "_fn", fn)
-
-    def __call__(self, *args: Any) -> Any:
-        return self._fn(*args)
-
-    def __setattr__(self, name: str, value: Any) -> None:
-        raise pickle.UnpicklingError("allow-listed pickle helpers cannot be modified")
-
-    def __setstate__(self, state: Any) -> None:
-        raise pickle.UnpicklingError("allow-listed pickle helpers cannot be modified")
-
-
-def _safe_reconstructor(cls: Any, base: Any, state: Any) -> Any:
-    """``copyreg._reconstructor`` limited to the TrainingTuple stand-in on top of ``object``."""
-    if cls is not _PickledTrainingTuple or base is not object or state is not None:
-        raise pickle.UnpicklingError(
-            "copyreg._reconstructor is allowed only for datasets.oxford.TrainingTuple on object")
-    return _PickledTrainingTuple.__new__(_PickledTrainingTuple)
-
-
-def _safe_codecs_encode(text: Any, encoding: str = "utf-8", errors: str = "strict") -> bytes:
-    """``_codecs.encode`` as protocol 0-2 pickles use it for bytes: latin-1 text only."""
-    if not isinstance(text, str) or str(encoding).lower().replace("-", "").replace("_", "") not in (
-            "latin1", "iso88591"):
-        raise pickle.UnpicklingError("_codecs.encode is allowed only for latin-1 text")
-    return text.encode("latin-1", errors="strict")
-
-
-def _no_size_argument(kind: type) -> Any:
-    """``bytes`` / ``bytearray`` as pickles call them (from data), never ``bytes(10**12)``: a size
-    argument would allocate that many zero bytes."""
-    def build(*args: Any) -> Any:
-        if args and isinstance(args[0], int):
-            raise pickle.UnpicklingError(f"{kind.__name__}() of a size is refused (allocates memory)")
-        return kind(*args)
-
-    return _Sealed(build)
-
-
-def _small_reconstruct(reconstruct: Any) -> Any:
-    """numpy's ``_reconstruct`` as its pickles call it: an ndarray of shape (0,) whose data comes
-    from ``__setstate__`` (checked against the shape there); a large shape would allocate."""
-    def build(subtype: Any, shape: Any, dtype: Any) -> Any:
-        if subtype is not np.ndarray or tuple(shape) not in ((0,), ()):
-            raise pickle.UnpicklingError("numpy _reconstruct is allowed only for an empty ndarray")
-        return reconstruct(subtype, shape, dtype)
-
-    return _Sealed(build)
-
-
-def _numpy_globals() -> dict[tuple[str, str], Any]:
-    try:
-        from numpy._core import multiarray as _ma  # numpy >= 2
-        from numpy._core import numeric as _num
-    except ImportError:  # pragma: no cover - numpy 1.x
-        from numpy.core import multiarray as _ma  # type: ignore[no-redef]
-        from numpy.core import numeric as _num  # type: ignore[no-redef]
-    table: dict[tuple[str, str], Any] = {("numpy", "ndarray"): np.ndarray, ("numpy", "dtype"): np.dtype}
-    for module in ("numpy.core.multiarray", "numpy._core.multiarray"):
-        table[(module, "_reconstruct")] = _small_reconstruct(_ma._reconstruct)
-        table[(module, "scalar")] = _ma.scalar
-    for module in ("numpy.core.numeric", "numpy._core.numeric"):
-        table[(module, "_frombuffer")] = _Sealed(_num._frombuffer)
-    return table
-
-
-_BUILTIN_CONTAINERS = ("dict", "list", "tuple", "set", "frozenset", "bytearray", "bytes", "str", "int",
-                       "float", "complex", "bool")
-
-TRAINING_TUPLE_GLOBALS = ("datasets.oxford.TrainingTuple", "datasets.base_datasets.TrainingTuple",
-                          "__main__.TrainingTuple")
-"""Class names under which the public scripts pickled their TrainingTuple (all mapped to the stand-in)."""
-
-_ALLOWED: dict[tuple[str, str], Any] = {}
-_PY2_MODULES = {"copy_reg": "copyreg", "__builtin__": "builtins"}
-_PY2_BUILTINS = {"unicode": "str", "long": "int"}
-
-
-def _allowed() -> dict[tuple[str, str], Any]:
-    if not _ALLOWED:
-        table = _numpy_globals()
-        import builtins
-        import collections
-
-        for name in _BUILTIN_CONTAINERS:
-            table[("builtins", name)] = getattr(builtins, name)
-        for kind in (bytes, bytearray):
-            table[("builtins", kind.__name__)] = _no_size_argument(kind)
-        table[("collections", "OrderedDict")] = collections.OrderedDict
-        table[("copyreg", "_reconstructor")] = _Sealed(_safe_reconstructor)
-        table[("builtins", "object")] = object  # only meaningful as _reconstructor's base
-        table[("_codecs", "encode")] = _Sealed(_safe_codecs_encode)
-        for dotted in TRAINING_TUPLE_GLOBALS:
-            module, _, name = dotted.rpartition(".")
-            table[(module, name)] = _PickledTrainingTuple
-        _ALLOWED.update(table)
-    return _ALLOWED
-
-
-class _AllowListUnpickler(pickle.Unpickler):
-    def __init__(self, handle: Any, source: str) -> None:
-        super().__init__(handle, encoding="latin1")  # latin1: Python 2 numpy pickles
-        self._source = source
-
-    def find_class(self, module: str, name: str) -> Any:
-        # Python 2 names (also written by Python 3 for protocols 0-2): map them as pickle's
-        # fix_imports does, which an overridden find_class bypasses.
-        py3_module = _PY2_MODULES.get(module, module)
-        py3_name = _PY2_BUILTINS.get(name, name) if py3_module == "builtins" else name
-        found = _allowed().get((py3_module, py3_name))
-        if found is None:
-            raise UnsafePickleError(
-                f"{self._source}: refused global '{module}.{name}': the pickle refers to code outside "
-                f"the allow-list (numpy arrays, plain containers, datasets.oxford.TrainingTuple); "
-                f"nothing was run")
-        return found
-
-    def persistent_load(self, pid: Any) -> Any:
-        raise UnsafePickleError(f"{self._source}: refused persistent id {pid!r}; nothing was run")
-
-
-def safe_load_pickle(path: PathLike) -> Any:
-    """Load a pickle allowing only numpy arrays/scalars, plain containers and TrainingTuple objects.
-
-    TrainingTuple objects come back as stand-ins with a ``state`` dict (their pickled attributes).
-    Raises :class:`UnsafePickleError` naming the refused global and the file, or
-    :class:`~lifelongpr.errors.DataError` for a missing or corrupt file.
-    """
-    p = Path(path)
-    if not p.is_file():
-        raise DataError(f"{p}: pickle file not found")
-    try:
-        # read from memory: a length field of 10^12 then asks io.BytesIO for at most what the file
-        # holds, where a file object's read(n) would allocate n bytes first
-        with open(p, "rb") as handle:
-            data = handle.read()
-        return _AllowListUnpickler(io.BytesIO(data), str(p)).load()
-    except UnsafePickleError:
-        raise
-    except DataError:
-        raise
-    except Exception as exc:  # UnpicklingError, EOFError, TypeError from a crafted stream, ...
-        raise DataError(f"{p}: cannot read pickle ({type(exc).__name__}: {exc})") from exc
-
-
-def _dump_pickle(path: PathLike, obj: Any) -> None:
-    with atomic_open(path, "wb") as handle:
-        pickle.dump(obj, handle, protocol=4)
-
-
-# --------------------------------------------------------------------------------------------
-# path resolution
-# --------------------------------------------------------------------------------------------
-
-_WINDOWS_ABS = re.compile(r"^[A-Za-z]:[\\/]")
-
-
-def _split_stored(stored: str) -> tuple[bool, tuple[str, ...]]:
-    """(is_absolute, components) of a stored path, POSIX or Windows style."""
-    if _WINDOWS_ABS.match(stored) or ("\\" in stored and "/" not in stored):
-        win = PureWindowsPath(stored)
-        parts = win.parts[1:] if win.anchor else win.parts
-        return bool(win.anchor), tuple(parts)
-    posix = PurePosixPath(stored)
-    parts = posix.parts[1:] if posix.is_absolute() else posix.parts
-    return posix.is_absolute(), tuple(part for part in parts if part not in ("", "."))
-
-
-class PathResolver:
-    """Resolve stored submap paths under ``root`` (see the module docstring); caches the prefix found."""
-
-    def __init__(self, root: PathLike, source: PathLike, check_files: bool = True) -> None:
-        self.root = Path(root).expanduser()
-        self.source = str(source)
-        self.check_files = check_files
-        self._strip_cache: dict[tuple[str, ...], int] = {}
-
-    def resolve(self, stored: Any, what: str) -> str:
-        if isinstance(stored, bytes):
-            stored = stored.decode("utf-8", errors="replace")
-        if not isinstance(stored, (str, Path)) or not str(stored):
-            raise DataError(f"{self.source}: {what}: expected a path string, got {stored!r}")
-        stored = str(stored)
-        absolute, parts = _split_stored(stored)
-        if not parts:
-            raise DataError(f"{self.source}: {what}: empty path {stored!r}")
-        if absolute and safe_is_file(Path(stored)):
-            return stored
-        candidates: list[Path] = [] if absolute else [self.root.joinpath(*parts)]
-        for prefix, strip in self._strip_cache.items():  # the prefix that worked for earlier paths
-            if parts[: len(prefix)] == prefix and strip < len(parts):
-                candidates.append(self.root.joinpath(*parts[strip:]))
-        for candidate in candidates:
-            if safe_is_file(candidate):
-                return str(candidate)
-        first = 0 if not absolute else 1
-        for strip in range(first, len(parts)):
-            candidate = self.root.joinpath(*parts[strip:])
-            if safe_is_file(candidate):
-                if strip > 0:
-                    self._strip_cache[parts[:strip]] = strip
-                return str(candidate)
-        if not self.check_files:
-            return str(self.root.joinpath(*parts)) if not absolute else stored
-        raise DataError(
-            f"{self.source}: {what}: submap file {stored!r} not found under root {self.root} "
-            f"(tried the path and every suffix of it)")
-
-
-def _relative_to_root(path: str, root: Optional[PathLike], where: str) -> str:
-    if root is None:
-        return str(path)
-    root_p = Path(root).expanduser()
-    p = Path(path)
-    if not p.is_absolute():
-        return PurePosixPath(*p.parts).as_posix() if p.parts else str(path)
-    for base, candidate in ((root_p, p), (root_p.resolve(), p), (root_p.resolve(), p.resolve())):
-        try:
-            return candidate.relative_to(base).as_posix()
-        except ValueError:
-            continue
-    raise DataError(f"{where}: path {path} is not inside root {root_p}")
-
-
-def _default_root(pickle_path: PathLike, root: Optional[PathLike]) -> Path:
-    return Path(root) if root is not None else Path(pickle_path).parent
 
 
 # --------------------------------------------------------------------------------------------
@@ -476,12 +195,12 @@ def load_training_tuples(pickle_path: PathLike, root: Optional[PathLike] = None,
     n = len(items)
     if n == 0:
         raise DataError(f"{source}: the training pickle holds no tuples")
-    resolver = PathResolver(_default_root(pickle_path, root), source, check_files)
+    resolver = PathResolver(default_root(pickle_path, root), source, check_files)
     tuples: list[TrainingTuple] = []
     isolated = 0
     for key, entry in items:
         where = f"tuple {key}"
-        if isinstance(entry, _PickledTrainingTuple):
+        if isinstance(entry, PickledTrainingTuple):
             state = entry.state
             missing = [f for f in ("rel_scan_filepath", "positives", "non_negatives") if f not in state]
             if missing:
@@ -570,7 +289,7 @@ def write_training_tuples(pickle_path: PathLike, tuples: Sequence[TrainingTuple]
         if position.shape != (2,):
             raise DataError(f"{source}: tuple {i} field 'position': expected [northing, easting]")
         entry: dict[str, Any] = {
-            "query": _relative_to_root(t.path, root, f"{source}: tuple {i}"),
+            "query": relative_to_root(t.path, root, f"{source}: tuple {i}"),
             "positives": positives,
             "non_negatives": non_negatives,
             "northing": float(position[0]),
@@ -580,7 +299,7 @@ def write_training_tuples(pickle_path: PathLike, tuples: Sequence[TrainingTuple]
         if include_negatives:
             entry["negatives"] = np.setdiff1d(all_ids, non_negatives, assume_unique=True)
         out[i] = entry
-    _dump_pickle(pickle_path, out)
+    dump_pickle(pickle_path, out)
 
 
 # --------------------------------------------------------------------------------------------
@@ -637,7 +356,7 @@ def load_evaluation_sets(database_pickle: PathLike, query_pickle: Optional[PathL
     """
     db_source = str(database_pickle)
     db_data = safe_load_pickle(database_pickle)
-    resolver = PathResolver(_default_root(database_pickle, root), db_source, check_files)
+    resolver = PathResolver(default_root(database_pickle, root), db_source, check_files)
     if query_pickle is None:
         if isinstance(db_data, list):
             if len(db_data) != 1:
@@ -665,7 +384,7 @@ def load_evaluation_sets(database_pickle: PathLike, query_pickle: Optional[PathL
     database = [_parse_run(run, db_source, f"run {i}", resolver, None, n_runs, None)[0]
                 for i, run in enumerate(db_data)]
     sizes = [len(run) for run in database]
-    q_resolver = PathResolver(_default_root(query_pickle, root), q_source, check_files)
+    q_resolver = PathResolver(default_root(query_pickle, root), q_source, check_files)
     queries: list[EvaluationRun] = []
     true_neighbours: list[list[dict[int, np.ndarray]]] = []
     for j, run in enumerate(q_data):
@@ -685,7 +404,7 @@ def load_database_runs(database_pickle: PathLike, root: Optional[PathLike] = Non
     """
     source = str(database_pickle)
     data = safe_load_pickle(database_pickle)
-    resolver = PathResolver(_default_root(database_pickle, root), source, check_files)
+    resolver = PathResolver(default_root(database_pickle, root), source, check_files)
     runs = data if isinstance(data, list) else [data]
     parsed = [_parse_run(run, source, f"run {i}", resolver, None, len(runs), None)[0]
               for i, run in enumerate(runs)]
@@ -702,7 +421,7 @@ def _run_entries(run: EvaluationRun, root: Optional[PathLike], where: str) -> di
         raise DataError(f"{where}: {len(run.timestamps)} timestamps for {len(run.paths)} paths")
     entries: dict[int, dict[Any, Any]] = {}
     for k, path in enumerate(run.paths):
-        entry: dict[Any, Any] = {"query": _relative_to_root(path, root, f"{where} entry {k}"),
+        entry: dict[Any, Any] = {"query": relative_to_root(path, root, f"{where} entry {k}"),
                                  "northing": float(positions[k, 0]), "easting": float(positions[k, 1])}
         if run.timestamps is not None:
             value = np.asarray(run.timestamps)[k]
@@ -728,7 +447,7 @@ def write_evaluation_sets(sets: EvaluationSets, database_pickle: PathLike,
         run = sets.database[0]
         if run.timestamps is None:
             raise DataError(f"{db_source}: single-session run needs timestamps")
-        _dump_pickle(database_pickle, _run_entries(run, root, f"{db_source}: run 0"))
+        dump_pickle(database_pickle, _run_entries(run, root, f"{db_source}: run 0"))
         return
     if sets.mode != "multi-session":
         raise DataError(f"{db_source}: unknown evaluation mode {sets.mode!r}; expected multi-session or "
@@ -758,5 +477,5 @@ def write_evaluation_sets(sets: EvaluationSets, database_pickle: PathLike,
                 idx = _index_array(neighbours[i], sizes[i], q_source, f"run {j} query {k} run {i}")
                 entries[k][i] = [int(v) for v in idx]
         queries.append(entries)
-    _dump_pickle(database_pickle, database)
-    _dump_pickle(query_pickle, queries)
+    dump_pickle(database_pickle, database)
+    dump_pickle(query_pickle, queries)
