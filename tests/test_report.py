@@ -158,7 +158,7 @@ def test_no_allocation_chart_without_memory(run_root, tmp_path):
 
 
 def test_labels_sort_in_natural_order():
-    from lifelongpr.evaluation.report import _method_rank
+    from lifelongpr.evaluation.runs import method_rank
 
     labels = ["tau-16", "tau-2", "lifelongpr", "tau-0.5", "ft", "b-x", "a-x"]
-    assert sorted(labels, key=_method_rank) == ["ft", "lifelongpr", "a-x", "b-x", "tau-0.5", "tau-2", "tau-16"]
+    assert sorted(labels, key=method_rank) == ["ft", "lifelongpr", "a-x", "b-x", "tau-0.5", "tau-2", "tau-16"]

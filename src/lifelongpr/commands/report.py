@@ -36,11 +36,11 @@ def run(args: argparse.Namespace) -> int:
         from pathlib import Path
 
         from ..evaluation.embeddings import write_embeddings
-        from ..evaluation.report import _slug, load_runs
+        from ..evaluation.report import load_runs, slug
 
         used: set[str] = set()
         for run in load_runs(args.run_dirs):
-            name = _slug(run.path.name)
+            name = slug(run.path.name)
             while name in used:  # two runs in folders of one name (seeds under different parents)
                 name += "_"
             used.add(name)
