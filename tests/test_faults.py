@@ -141,11 +141,11 @@ def test_a_kill_while_the_results_are_written_leaves_a_run_that_finishes(protoco
                                                                          tmp_path_factory, monkeypatch):
     """The last writes of a run: killed while results.md is written (its temporary file left), the
     run is not yet finished, so the next start completes it, with both files and no stray file."""
-    from lifelongpr.data import clouds
+    from lifelongpr import atomic_files
 
     expected, _ = _reference(protocol, "ft", tmp_path_factory)
     out = tmp_path / "run"
-    write = clouds.atomic_write_bytes
+    write = atomic_files.atomic_write_bytes
 
     def killed_on_results_md(path, data, *args, **kwargs):
         if Path(path).name == "results.md":
@@ -153,10 +153,10 @@ def test_a_kill_while_the_results_are_written_leaves_a_run_that_finishes(protoco
             raise SystemExit(137)
         return write(path, data, *args, **kwargs)
 
-    monkeypatch.setattr(clouds, "atomic_write_bytes", killed_on_results_md)
+    monkeypatch.setattr(atomic_files, "atomic_write_bytes", killed_on_results_md)
     with pytest.raises(SystemExit):
         main(_args(protocol, "ft", out))
-    monkeypatch.setattr(clouds, "atomic_write_bytes", write)
+    monkeypatch.setattr(atomic_files, "atomic_write_bytes", write)
     assert not (out / "results.json").exists()
     assert main(_args(protocol, "ft", out)) == 0
     assert (out / "results.md").is_file() and _no_temporary_files(out)

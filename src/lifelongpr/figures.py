@@ -6,9 +6,9 @@ would break a notebook's inline plots. Every picture the package draws goes thro
 
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
+
+from .atomic_files import atomic_open
 
 
 def new_figure(width: float, height: float, layout: str | None = None, dpi: int = 100):
@@ -26,14 +26,6 @@ def save_figure(fig, path, dpi: int | None = None) -> Path:
     that a reader never sees half a picture."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
-        fig.savefig(tmp, format="png", dpi=dpi or fig.dpi)
-        os.chmod(tmp, 0o644)  # mkstemp's 0600 would keep the picture from everyone else
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    with atomic_open(path, "wb") as handle:
+        fig.savefig(handle, format="png", dpi=dpi or fig.dpi)
     return path

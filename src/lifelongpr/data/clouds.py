@@ -48,14 +48,13 @@ destination folder and ``os.replace`` it, so an existing file is never left half
 
 from __future__ import annotations
 
-import contextlib
 import os
-import tempfile
 from pathlib import Path
-from typing import IO, Iterator, Optional, Union
+from typing import Optional, Union
 
 import numpy as np
 
+from ..atomic_files import atomic_open, atomic_write_bytes
 from ..errors import DataError
 
 PathLike = Union[str, "os.PathLike[str]"]
@@ -82,35 +81,8 @@ BIN_FORMATS = ("auto", "kitti", "benchmark")
 
 
 # --------------------------------------------------------------------------------------------
-# atomic writing (shared by the data modules)
+# paths
 # --------------------------------------------------------------------------------------------
-
-
-@contextlib.contextmanager
-def atomic_open(path: PathLike, mode: str = "wb") -> Iterator[IO]:
-    """Open a temporary file beside ``path``; on success it replaces ``path`` atomically.
-
-    On any error the temporary file is removed and ``path`` (if it existed) is untouched.
-    """
-    if mode not in ("wb", "w"):
-        raise ValueError(f"atomic_open: mode must be 'wb' or 'w', got {mode!r}")
-    target = Path(path)
-    folder = target.parent if str(target.parent) else Path(".")
-    if not folder.is_dir():
-        raise DataError(f"{target}: folder {folder} does not exist")
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=folder)
-    try:
-        with os.fdopen(fd, mode, **({} if "b" in mode else {"encoding": "utf-8", "newline": ""})) as handle:
-            yield handle
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp_name, target)
-    except BaseException as exc:
-        with contextlib.suppress(OSError):
-            os.unlink(tmp_name)
-        if isinstance(exc, OSError) and exc.filename is None:  # name the file in the message
-            raise OSError(exc.errno, exc.strerror, str(target)) from exc
-        raise
 
 
 def safe_is_file(path: PathLike) -> bool:
@@ -120,12 +92,6 @@ def safe_is_file(path: PathLike) -> bool:
         return Path(path).is_file()
     except (OSError, ValueError):
         return False
-
-
-def atomic_write_bytes(path: PathLike, data: bytes) -> None:
-    """Write ``data`` to ``path`` atomically (temporary file in the same folder + ``os.replace``)."""
-    with atomic_open(path, "wb") as handle:
-        handle.write(data)
 
 
 # --------------------------------------------------------------------------------------------

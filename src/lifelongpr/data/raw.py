@@ -34,7 +34,8 @@ from typing import Optional, Sequence
 import numpy as np
 
 from ..errors import DataError
-from .clouds import PathLike, POINTS_PER_SUBMAP, atomic_write_bytes, read_scan, write_bin, write_npy
+from ..atomic_files import atomic_write_bytes
+from .clouds import PathLike, POINTS_PER_SUBMAP, read_scan, write_bin, write_npy
 from .prepare import discover_run, read_run_csv
 from .synth import recipes
 

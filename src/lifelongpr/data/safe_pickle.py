@@ -17,7 +17,8 @@ from typing import Any
 import numpy as np
 
 from ..errors import DataError
-from .clouds import PathLike, atomic_open
+from ..atomic_files import atomic_open
+from .clouds import PathLike
 
 __all__ = ["UnsafePickleError", "safe_load_pickle", "dump_pickle", "PickledTrainingTuple",
            "TRAINING_TUPLE_GLOBALS"]

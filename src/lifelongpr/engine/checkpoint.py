@@ -22,6 +22,7 @@ from typing import Any
 
 import torch
 
+from ..atomic_files import atomic_open
 from ..errors import CheckpointError
 from .signals import critical_section
 
@@ -76,26 +77,15 @@ def save_checkpoint(path: str | Path, state: dict[str, Any], keep_previous: bool
     # call (torch's stream writer would report a full disk as a RuntimeError)
     buffer = io.BytesIO()
     torch.save(state, buffer)
+    def keep_previous_file() -> None:
+        # the current file becomes the previous one through a second name (a hard link, or a copy
+        # where links are not supported), so that `path` itself never goes missing
+        if path.is_file():
+            _keep_as_previous(path)
+
     with critical_section():
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-        try:
-            with os.fdopen(fd, "wb") as handle:
-                handle.write(buffer.getbuffer())
-                handle.flush()
-                os.fsync(handle.fileno())
-            if keep_previous and path.is_file():
-                # the current file becomes the previous one through a second name (a hard link, or
-                # a copy where links are not supported), so that `path` itself never goes missing
-                _keep_as_previous(path)
-            os.replace(tmp, path)
-        except BaseException as exc:
-            try:
-                os.unlink(tmp)
-            except FileNotFoundError:
-                pass
-            if isinstance(exc, OSError) and exc.filename is None:
-                raise OSError(exc.errno, exc.strerror, str(path)) from exc
-            raise
+        with atomic_open(path, "wb", before_replace=keep_previous_file if keep_previous else None) as handle:
+            handle.write(buffer.getbuffer())
 
 
 def _keep_as_previous(path: Path) -> None:

@@ -148,7 +148,7 @@ def load_results(path: Path) -> dict:
 
 
 def write_json_atomic(path: Path, data) -> None:
-    from ..data.clouds import atomic_write_bytes
+    from ..atomic_files import atomic_write_bytes
 
     atomic_write_bytes(path, json.dumps(data, indent=2, default=_json_default).encode("utf-8"))
 
@@ -505,7 +505,7 @@ class LifelongRun:
             "config": self.config_dict,
         }
         if self.dist.is_main:
-            from ..data.clouds import atomic_write_bytes
+            from ..atomic_files import atomic_write_bytes
 
             # results.json marks the run finished (a finished run is never entered again), so it
             # goes last: a process killed before it leaves an unfinished run, which the next start

@@ -22,7 +22,7 @@ import re
 from collections.abc import Iterable, Mapping
 from pathlib import Path
 
-from ..data.clouds import atomic_write_bytes
+from ..atomic_files import atomic_write_bytes
 from ..errors import DataError
 from .metrics import FORGETTING_MODES
 from .report_figures import plot_allocation, plot_heatmaps, plot_recall_over_stages

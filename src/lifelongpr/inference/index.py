@@ -25,13 +25,13 @@ refused naming the file.
 from __future__ import annotations
 
 import json
-import os
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from ..atomic_files import atomic_open
 from ..errors import DataError
 
 FORMAT = "lifelongpr-place-index"
@@ -234,10 +234,8 @@ class PlaceIndex:
                   "paths": np.asarray(self.paths, dtype=str)}
         if self.faiss_index is not None:
             arrays["faiss"] = np.asarray(faiss_module().serialize_index(self.faiss_index), dtype=np.uint8)
-        tmp = path.with_name(f".{path.name}.tmp.npz")
-        with open(tmp, "wb") as handle:
+        with atomic_open(path, "wb") as handle:
             np.savez(handle, **arrays)
-        os.replace(tmp, path)
 
     @classmethod
     def load(cls, path: str | Path) -> "PlaceIndex":

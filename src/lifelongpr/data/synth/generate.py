@@ -267,7 +267,7 @@ def _check_manifest(root: Path, manifest: dict) -> None:
 
 
 def _write_manifest(root: Path, manifest: dict) -> None:
-    from ..clouds import atomic_write_bytes
+    from ...atomic_files import atomic_write_bytes
 
     file = root / "synth.json"
     if not file.is_file():
@@ -296,7 +296,7 @@ def plan_summary(m) -> str:
 
 
 def _write_csv(path: Path, run: RunPlan):
-    from ..clouds import atomic_write_bytes
+    from ...atomic_files import atomic_write_bytes
 
     buf = io.StringIO()
     buf.write("timestamp,northing,easting\n")
@@ -378,7 +378,7 @@ def protocol_dict(name: str, domains, scale="small") -> dict:
 def write_protocol(path: Path, name: str, domains, scale) -> Path:
     import yaml
 
-    from ..clouds import atomic_write_bytes
+    from ...atomic_files import atomic_write_bytes
 
     text = yaml.safe_dump(protocol_dict(name, domains, scale), sort_keys=False)
     atomic_write_bytes(path, text.encode())
