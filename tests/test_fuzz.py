@@ -361,7 +361,7 @@ def test_checkpoint(seeds):
 
 
 def test_results_json(seeds):
-    from lifelongpr.engine.runner import load_results
+    from lifelongpr.engine.run_files import load_results
     from lifelongpr.evaluation.report import load_runs
 
     seed = (seeds / "results.json").read_bytes()

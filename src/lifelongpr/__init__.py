@@ -34,7 +34,7 @@ _HOMES = {
     "PlaceIndex": ".inference.index",
     "RecallMatrix": ".evaluation.metrics",
     "LifelongRun": ".engine.runner",
-    "load_trained_model": ".engine.runner",
+    "load_trained_model": ".engine.model_file",
     "RunConfig": ".config",
     "load_config": ".config",
     "build_run_config": ".config",

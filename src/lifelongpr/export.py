@@ -8,7 +8,7 @@ match the eager model's to float rounding (tests compare them through onnxruntim
 MinkLoc3D cannot be exported: its sparse convolutions build kernel maps whose sizes depend on
 which voxels a cloud occupies (data-dependent shapes from ``unique``/``searchsorted``), which
 neither ``torch.export`` nor ONNX can express. Run it from Python instead: ``PlaceRecognizer``
-or :func:`lifelongpr.engine.runner.load_trained_model` (plain eager PyTorch, no TorchScript).
+or :func:`lifelongpr.engine.model_file.load_trained_model` (plain eager PyTorch, no TorchScript).
 """
 
 from __future__ import annotations

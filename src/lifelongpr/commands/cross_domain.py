@@ -34,7 +34,7 @@ def run(args) -> int:
     describe, descriptor = bev_describe, "bird's-eye histogram"
     if args.ckpt:
         from ..engine.devices import resolve_device
-        from ..engine.runner import load_trained_model
+        from ..engine.model_file import load_trained_model
 
         model, _ = load_trained_model(args.ckpt, resolve_device(args.device))
         describe, descriptor = model_describe(model), args.ckpt
@@ -47,7 +47,7 @@ def run(args) -> int:
         print(f"| {row['world']} | " + " | ".join(f"{row['recall'][r]:.1f}" for r in recipes) + " |")
     result = {"descriptor": descriptor, "scale": args.scale, "seed": args.seed, "rows": rows}
     if args.out:
-        from ..engine.runner import write_json_atomic
+        from ..engine.run_files import write_json_atomic
 
         write_json_atomic(Path(args.out), result)
     print(json.dumps(result))

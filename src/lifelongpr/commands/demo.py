@@ -54,7 +54,8 @@ def run(args) -> int:
     from ..data import synth
     from ..data.synth.domains import get_protocol, get_scale
     from ..lock import hold_run_directory
-    from ..engine.runner import LifelongRun, check_run_config
+    from ..engine.run_checks import check_run_config
+    from ..engine.runner import LifelongRun
     from ..errors import ConfigError
     from ..evaluation.report import write_report
     from ..strategies import STRATEGIES

@@ -39,7 +39,7 @@ def evaluate_checkpoint(ckpt, args, echo: bool = True) -> dict:
     ``args.protocol`` (or ``args.env``), keyed by environment; prints one line per environment
     to stderr when ``echo``."""
     from ..engine.devices import resolve_device
-    from ..engine.runner import load_trained_model
+    from ..engine.model_file import load_trained_model
 
     model, _ = load_trained_model(ckpt, resolve_device(args.device))
     return evaluate_model(model, args, echo)

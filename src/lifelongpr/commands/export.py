@@ -27,7 +27,7 @@ def run(args) -> int:
         raise LifelongPRError(f"--out {out}: folder {out.parent} does not exist")
     import torch
 
-    from ..engine.runner import load_trained_model
+    from ..engine.model_file import load_trained_model
     from ..export import export_onnx, export_program, onnx_max_abs_difference
 
     model, _ = load_trained_model(args.ckpt, "cpu")

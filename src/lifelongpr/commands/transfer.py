@@ -19,7 +19,8 @@ def add_arguments(parser) -> None:
 
 def run(args) -> int:
     from ..engine.devices import resolve_device
-    from ..engine.runner import load_trained_model, write_json_atomic
+    from ..engine.model_file import load_trained_model
+    from ..engine.run_files import write_json_atomic
     from ..errors import CheckpointError
     from ..evaluation.transfer import transfer_summary
 

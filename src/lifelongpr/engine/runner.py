@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import json
 import logging
 import time
 from pathlib import Path
@@ -28,7 +27,11 @@ from .checkpoint import load_checkpoint, load_checkpoint_with_fallback, previous
 from .devices import resolve_device, resolve_precision, set_deterministic
 from .distributed import DistributedContext
 from ..lock import hold_run_directory, remove_stale_temporaries
-from .components import create_run_model, create_strategy
+from .components import create_strategy
+from .model_file import prepare_model_for_state, save_model_file
+from .run_checks import check_run_config, warn_without_negatives
+from .run_files import (CHECKPOINT_FILE, MODEL_FILE, RESULTS_FILE, load_results, results_markdown,
+                        write_json_atomic)
 from .plan import plan_summary, training_plan
 from .signals import interruptible
 from .trainer import Trainer, TrainingDiverged, derive_seed
@@ -36,21 +39,6 @@ from .trainer import Trainer, TrainingDiverged, derive_seed
 log = logging.getLogger(__name__)
 
 
-def warn_without_negatives(env_name: str, source, tuples, negative_radius: float) -> int:
-    """Warn (naming the environment) about tuples whose non-negatives cover every other tuple:
-    they can never be the anchor of a triplet. Returns their count."""
-    n = len(tuples)
-    count = sum(1 for t in tuples if len(t.non_negatives) >= n)
-    if count:
-        log.warning("environment %s (%s): %d of %d training tuples have no negatives (every other "
-                    "submap is a non-negative; the protocol's negative radius is %g m)%s", env_name,
-                    source, count, n, negative_radius,
-                    ": no triplet can be formed" if count == n else "")
-    return count
-
-RESULTS_FILE = "results.json"
-CHECKPOINT_FILE = "checkpoint.pt"
-MODEL_FILE = "model.pt"
 # Keys (dotted) that may differ between a run and its resumption without changing its results.
 RESUME_FREE_KEYS = {"device", "threads", "train.num_workers", "log"}
 # the train keys that shape a stage's schedule: a base model is compared on the first stage's
@@ -58,57 +46,6 @@ RESUME_FREE_KEYS = {"device", "threads", "train.num_workers", "log"}
 SCHEDULE_KEYS = {"epochs", "milestones", "lr", "epoch_scale", "lr_scale", "first_stage_epochs",
                  "first_stage_milestones", "first_stage_lr", "first_stage_epoch_scale",
                  "first_stage_lr_scale"}
-
-
-PHASE_OPTIMIZERS = ("adam", "sgd")
-PHASE_TRAINABLE = ("all", "backbone", "prompt")
-
-
-def check_schedule(strategy, stages: int) -> None:
-    """Refuse, naming the stage and phase, a schedule the trainer would fail on mid-run."""
-    import math
-
-    for stage in range(stages):
-        for phase in strategy.phases(stage):
-            where = f"schedule of stage {stage + 1}, phase {phase.name!r}"
-            if not isinstance(phase.epochs, int) or phase.epochs < 1:
-                raise ConfigError(f"{where}: epochs must be a positive integer, got {phase.epochs!r}")
-            if not math.isfinite(phase.lr) or phase.lr <= 0:
-                raise ConfigError(f"{where}: the learning rate must be a positive number, got {phase.lr!r}")
-            if not math.isfinite(phase.weight_decay) or phase.weight_decay < 0:
-                raise ConfigError(f"{where}: weight decay must be >= 0, got {phase.weight_decay!r}")
-            if not math.isfinite(phase.lr_gamma) or phase.lr_gamma <= 0:
-                raise ConfigError(f"{where}: lr_gamma must be a positive number, got {phase.lr_gamma!r}")
-            if any(not isinstance(m, int) or m < 1 for m in phase.milestones):
-                raise ConfigError(f"{where}: milestones must be positive epoch numbers, got "
-                                  f"{phase.milestones!r}")
-            if phase.optimizer not in PHASE_OPTIMIZERS:
-                raise ConfigError(f"{where}: unknown optimiser {phase.optimizer!r} (valid: "
-                                  f"{', '.join(PHASE_OPTIMIZERS)})")
-            if phase.trainable not in PHASE_TRAINABLE:
-                raise ConfigError(f"{where}: trainable must be one of {', '.join(PHASE_TRAINABLE)}, "
-                                  f"got {phase.trainable!r}")
-
-
-def check_train_settings(cfg: RunConfig) -> None:
-    """Loop settings the trainer would only trip over after the first checkpoint."""
-    train = cfg.train
-    for key in ("batch_size", "batch_size_limit", "eval_batch_size"):
-        if getattr(train, key) < 1:
-            raise ConfigError(f"train.{key}: expected a positive integer, got {getattr(train, key)!r}")
-    if train.batch_size_limit < train.batch_size:
-        raise ConfigError(f"train.batch_size_limit: {train.batch_size_limit} is below train.batch_size "
-                          f"{train.batch_size}")
-    if train.batches_per_epoch < 0:
-        raise ConfigError(f"train.batches_per_epoch: expected >= 0, got {train.batches_per_epoch!r}")
-    if cfg.memory.k_total < 0:
-        raise ConfigError(f"memory.k_total: expected >= 0, got {cfg.memory.k_total!r}")
-
-
-def prepare_model_for_state(model, state: dict, prompt_cfg: dict | None) -> None:
-    """Attach a prompt module before loading a state that has one."""
-    if any(key.startswith("prompt.") for key in state) and model.prompt is None:
-        model.add_prompt(**(prompt_cfg or {}))
 
 
 def _diff_keys(a, b, prefix="") -> list[str]:
@@ -120,46 +57,6 @@ def _diff_keys(a, b, prefix="") -> list[str]:
             keys += _diff_keys(a.get(key), b.get(key), f"{prefix}{key}.")
         return keys
     return [] if a == b else [prefix.rstrip(".")]
-
-
-def _json_default(obj):
-    if isinstance(obj, (np.floating, np.integer)):
-        return obj.item()
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, Path):
-        return str(obj)
-    raise TypeError(f"not JSON serialisable: {type(obj).__name__}")
-
-
-def load_results(path: Path) -> dict:
-    """A finished run's ``results.json``, checked to hold what its readers use."""
-    from ..evaluation import RecallMatrix
-
-    data = read_json_object(path)
-    if data.get("status") != "finished":
-        raise DataError(f"{path}: expected 'status': 'finished', got {data.get('status')!r}")
-    RecallMatrix.from_json(data, source=str(path))
-    metrics = data.get("metrics")
-    if not isinstance(metrics, dict) or not all(isinstance(metrics.get(k), (int, float))
-                                                for k in ("mR@1", "mIR@1", "F")):
-        raise DataError(f"{path}: field 'metrics' must hold numbers mR@1, mIR@1 and F")
-    return data
-
-
-def write_json_atomic(path: Path, data) -> None:
-    from ..atomic_files import atomic_write_bytes
-
-    atomic_write_bytes(path, json.dumps(data, indent=2, default=_json_default).encode("utf-8"))
-
-
-def check_run_config(cfg: RunConfig, stages: int, strategy=None, device: torch.device | None = None):
-    """Everything about a configuration that can be refused before a run writes: the method and
-    its parameters, the loop settings, every stage's schedule and the model. Returns the model."""
-    strategy = strategy if strategy is not None else create_strategy(cfg)
-    check_train_settings(cfg)
-    check_schedule(strategy, stages)
-    return create_run_model(cfg, device if device is not None else torch.device("cpu"))
 
 
 class LifelongRun:
@@ -615,47 +512,8 @@ class LifelongRun:
         })
 
     def _save_model(self, model, path: Path, environments: list[str]) -> None:
-        from ..models.registry import model_spec
-
         if not self.dist.is_main:
             return
-        save_checkpoint(path, {
-            "kind": "model", "model": model_spec(model.backbone), "state": model.state_dict(),
-            "prompt": self._prompt_cfg() if model.prompt is not None else None,
-            "environments": environments, "protocol": self.protocol.name,
-            "method": self.cfg.method.get("name"), "config": self.config_dict,
-        })
-
-
-def load_trained_model(path: str | Path, device: str | torch.device = "cpu"):
-    """Rebuild a ``PromptedModel`` from a ``model.pt`` / ``stage_N.pt`` file."""
-    from ..models.prompted import PromptedModel
-    from ..models.registry import model_from_spec
-
-    state = load_checkpoint(path)
-    if state.get("kind") != "model":
-        raise CheckpointError(f"{path}: not a model checkpoint (a run's checkpoint.pt? use model.pt)")
-    backbone = model_from_spec(state["model"])
-    model = PromptedModel(backbone)
-    prepare_model_for_state(model, state["state"], state.get("prompt"))
-    try:
-        model.load_state_dict(state["state"])
-    except RuntimeError as exc:
-        raise CheckpointError(f"{path}: weights do not fit the {state['model'].get('name')} model ({exc})") from None
-    model.to(device).eval()
-    return model, state
-
-
-def results_markdown(results: dict) -> str:
-    names = results["environments"]
-    lines = [f"# {results['method']} on {results['protocol']} ({results['backbone']}, seed {results['seed']})",
-             "", "Recall@1 (%) after each stage (rows) on each environment (columns).", "",
-             "| after stage | " + " | ".join(names) + " |", "|---" * (len(names) + 1) + "|"]
-    for t, row in enumerate(results["recall_matrix"]):
-        cells = ["" if v is None else f"{v:.2f}" for v in row]
-        lines.append(f"| {t + 1} {names[t]} | " + " | ".join(cells) + " |")
-    m = results["metrics"]
-    lines += ["", "| mIR@1 | mR@1 | F | F (published code) |", "|---|---|---|---|",
-              f"| {m['mIR@1']:.2f} | {m['mR@1']:.2f} | {m['F']:.2f} | {m['F_published']:.2f} |", "",
-              f"Wall time: {results['seconds']:.0f} s."]
-    return "\n".join(lines) + "\n"
+        save_model_file(path, model, prompt_cfg=self._prompt_cfg(), environments=environments,
+                        protocol=self.protocol.name, method=self.cfg.method.get("name"),
+                        config=self.config_dict)

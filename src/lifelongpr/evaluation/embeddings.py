@@ -53,7 +53,7 @@ def environment_samples(run_dir: Path, per_env: int) -> tuple[list[str], dict[st
 def stage_descriptors(run_dir, per_env: int = 150, device: str = "cpu") -> dict:
     """``{"environments", "labels" (n,), "stages": [(n, d) per stage]}`` for a finished run."""
     from ..engine.describe import compute_descriptors
-    from ..engine.runner import load_trained_model
+    from ..engine.model_file import load_trained_model
 
     run_dir = Path(run_dir)
     names, paths = environment_samples(run_dir, per_env)

@@ -35,7 +35,7 @@ class PlaceRecognizer:
     def __init__(self, checkpoint: str | Path, device: str = "auto", precision: str = "fp32",
                  batch_size: int = 32) -> None:
         from ..engine.devices import resolve_device, resolve_precision
-        from ..engine.runner import load_trained_model
+        from ..engine.model_file import load_trained_model
         from ..models.registry import model_spec
 
         self.checkpoint = Path(checkpoint)

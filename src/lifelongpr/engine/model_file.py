@@ -1,0 +1,54 @@
+"""A trained model's file (``model.pt``, ``stage_N.pt``): what it holds and how a model is rebuilt
+from it.
+
+The file is a checkpoint (:mod:`.checkpoint`: atomic, digest-checked) of kind ``"model"``: the
+backbone's spec (name and config), the weights, the prompt module's config when there is one, the
+environments it was trained on, the protocol, the method and the run's configuration. It needs
+no run directory: ``eval``, ``query``, ``export`` and ``index`` read it alone.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+
+from ..errors import CheckpointError
+from .checkpoint import load_checkpoint, save_checkpoint
+
+
+def save_model_file(path: Path, model, *, prompt_cfg: dict | None, environments: list[str],
+                    protocol: str, method: str | None, config: dict) -> None:
+    """Write ``model`` (a ``PromptedModel``) as a model file at ``path``."""
+    from ..models.registry import model_spec
+
+    save_checkpoint(path, {
+        "kind": "model", "model": model_spec(model.backbone), "state": model.state_dict(),
+        "prompt": prompt_cfg if model.prompt is not None else None,
+        "environments": environments, "protocol": protocol, "method": method, "config": config,
+    })
+
+
+def prepare_model_for_state(model, state: dict, prompt_cfg: dict | None) -> None:
+    """Attach a prompt module before loading a state that has one."""
+    if any(key.startswith("prompt.") for key in state) and model.prompt is None:
+        model.add_prompt(**(prompt_cfg or {}))
+
+
+def load_trained_model(path: str | Path, device: str | torch.device = "cpu"):
+    """Rebuild a ``PromptedModel`` from a ``model.pt`` / ``stage_N.pt`` file."""
+    from ..models.prompted import PromptedModel
+    from ..models.registry import model_from_spec
+
+    state = load_checkpoint(path)
+    if state.get("kind") != "model":
+        raise CheckpointError(f"{path}: not a model checkpoint (a run's checkpoint.pt? use model.pt)")
+    backbone = model_from_spec(state["model"])
+    model = PromptedModel(backbone)
+    prepare_model_for_state(model, state["state"], state.get("prompt"))
+    try:
+        model.load_state_dict(state["state"])
+    except RuntimeError as exc:
+        raise CheckpointError(f"{path}: weights do not fit the {state['model'].get('name')} model ({exc})") from None
+    model.to(device).eval()
+    return model, state

@@ -1,0 +1,64 @@
+"""The files a run directory holds besides its checkpoints: ``results.json`` and ``results.md``.
+
+``results.json`` is what every reader of a finished run uses (``lifelongpr report``, ``metrics``,
+a new machine skipping the run); :func:`load_results` checks that it holds those fields.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from ..atomic_files import atomic_write_bytes
+from ..errors import DataError
+from ..jsonfile import read_json_object
+
+RESULTS_FILE = "results.json"
+CHECKPOINT_FILE = "checkpoint.pt"
+MODEL_FILE = "model.pt"
+
+
+def _json_default(obj):
+    if isinstance(obj, (np.floating, np.integer)):
+        return obj.item()
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, Path):
+        return str(obj)
+    raise TypeError(f"not JSON serialisable: {type(obj).__name__}")
+
+
+def load_results(path: Path) -> dict:
+    """A finished run's ``results.json``, checked to hold what its readers use."""
+    from ..evaluation import RecallMatrix
+
+    data = read_json_object(path)
+    if data.get("status") != "finished":
+        raise DataError(f"{path}: expected 'status': 'finished', got {data.get('status')!r}")
+    RecallMatrix.from_json(data, source=str(path))
+    metrics = data.get("metrics")
+    if not isinstance(metrics, dict) or not all(isinstance(metrics.get(k), (int, float))
+                                                for k in ("mR@1", "mIR@1", "F")):
+        raise DataError(f"{path}: field 'metrics' must hold numbers mR@1, mIR@1 and F")
+    return data
+
+
+def write_json_atomic(path: Path, data) -> None:
+    atomic_write_bytes(path, json.dumps(data, indent=2, default=_json_default).encode("utf-8"))
+
+
+def results_markdown(results: dict) -> str:
+    names = results["environments"]
+    lines = [f"# {results['method']} on {results['protocol']} ({results['backbone']}, seed {results['seed']})",
+             "", "Recall@1 (%) after each stage (rows) on each environment (columns).", "",
+             "| after stage | " + " | ".join(names) + " |", "|---" * (len(names) + 1) + "|"]
+    for t, row in enumerate(results["recall_matrix"]):
+        cells = ["" if v is None else f"{v:.2f}" for v in row]
+        lines.append(f"| {t + 1} {names[t]} | " + " | ".join(cells) + " |")
+    m = results["metrics"]
+    lines += ["", "| mIR@1 | mR@1 | F | F (published code) |", "|---|---|---|---|",
+              f"| {m['mIR@1']:.2f} | {m['mR@1']:.2f} | {m['F']:.2f} | {m['F_published']:.2f} |", "",
+              f"Wall time: {results['seconds']:.0f} s."]
+    return "\n".join(lines) + "\n"
