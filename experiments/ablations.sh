@@ -7,7 +7,9 @@
 # two-stage row, has the head-to-head's lifelongpr configuration exactly: it is that run
 # (lifelongpr-seedS there, run here when missing, in the head-to-head's form), not a second copy,
 # and the report takes it from there. Every seed gets its own run folders (NAME-seedS), so the
-# report pairs the rows seed by seed. Resumable run by run.
+# report pairs the rows seed by seed. Resumable run by run. Row (f) writes into the head-to-head's
+# folder: run the two batches one after the other, not at once (a run directory is locked by the
+# process running it, and the second process would stop the batch there).
 #   bash experiments/ablations.sh [OUT] [SEEDS]      (H2H: the head-to-head's folder)
 set -euo pipefail
 . "$(dirname "$0")/base_model.sh"

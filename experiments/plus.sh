@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # lifelongpr-plus against the faithful method, MinkLoc3D, synth-seq1 and synth-seq2, 5 seeds, and
 # its parts one at a time (the ablation the variant is judged by). Every run starts from the
-# head-to-head batch's plain first stage of its seed (ft-seedS/stage_0.pt, as lifelongpr there),
+# head-to-head batch's plain first stage of its seed (ft-seedS/stage_0.pt, as lifelongpr there, or
+# a sibling's where FT's is gone: experiments/base_model.sh),
 # so the runs differ only from the second environment on and pair with the head-to-head's
 # lifelongpr-seedS in one report. Resumable run by run.
 #   bash experiments/plus.sh [OUT] [SEEDS] [PROTOCOLS] [ROWS]

@@ -7,7 +7,7 @@ import stat
 
 import pytest
 
-from lifelongpr.atomic_files import atomic_open, atomic_write_bytes, new_file_mode
+from lifelongpr.atomic_files import atomic_open, atomic_write_bytes
 
 pytestmark = pytest.mark.skipif(os.name != "posix", reason="POSIX permission bits")
 
@@ -30,10 +30,22 @@ def test_a_written_file_has_the_mode_open_would_give_it(tmp_path, umask):
     atomic_write_bytes(tmp_path / "atomic.bin", b"x")
     with atomic_open(tmp_path / "atomic.txt", "w") as handle:
         handle.write("x")
-    assert new_file_mode() == 0o666 & ~umask == _mode(plain)
+    assert _mode(plain) == 0o666 & ~umask
     # mkstemp alone would leave 0600: unreadable by the group on a shared machine
     assert _mode(tmp_path / "atomic.bin") == _mode(plain) == _mode(tmp_path / "atomic.txt")
-    assert os.umask(umask) == umask  # reading the umask put it back
+    assert os.umask(umask) == umask  # the umask itself is left as it was
+
+
+def test_a_replaced_file_keeps_its_mode_as_under_open(tmp_path, umask):
+    path = tmp_path / "private.bin"
+    atomic_write_bytes(path, b"first")
+    os.chmod(path, 0o600)
+    atomic_write_bytes(path, b"second")
+    assert path.read_bytes() == b"second" and _mode(path) == 0o600
+    os.chmod(path, 0o644)
+    with atomic_open(path, "w") as handle:
+        handle.write("third")
+    assert _mode(path) == 0o644
 
 
 def test_checkpoints_figures_and_indexes_get_the_same_mode(tmp_path, umask):

@@ -153,6 +153,8 @@ def test_a_kill_while_the_results_are_written_leaves_a_run_that_finishes(protoco
             raise SystemExit(137)
         return write(path, data, *args, **kwargs)
 
+    # the runner imports atomic_write_bytes where it writes results.md, so the patch reaches it;
+    # a module that bound the name at import would not be intercepted (and the test would fail)
     monkeypatch.setattr(atomic_files, "atomic_write_bytes", killed_on_results_md)
     with pytest.raises(SystemExit):
         main(_args(protocol, "ft", out))

@@ -120,9 +120,12 @@ def write_embeddings(run_dir, out_dir, per_env: int = 150, device: str = "cpu") 
                         "stages": [stored[f"stage_{t}"] for t in range(int(stored["count"]))]}
     if data is None:
         data = stage_descriptors(run_dir, per_env, device)
-        np.savez(cache, environments=np.asarray(data["environments"], dtype=str), labels=data["labels"],
-                 count=len(data["stages"]), per_env=per_env,
-                 **{f"stage_{t}": d for t, d in enumerate(data["stages"])})
+        from ..atomic_files import atomic_open
+
+        with atomic_open(cache, "wb") as handle:  # a half-written cache would be read next time
+            np.savez(handle, environments=np.asarray(data["environments"], dtype=str),
+                     labels=data["labels"], count=len(data["stages"]), per_env=per_env,
+                     **{f"stage_{t}": d for t, d in enumerate(data["stages"])})
     results = json.loads((run_dir / "results.json").read_text())
     title = (f"{results.get('label', results.get('method'))} on {results.get('protocol')} "
              f"({results.get('backbone')}, seed {results.get('seed')}): t-SNE of the descriptors")
