@@ -5,7 +5,7 @@
 # first stage), and with none, the run trains its first stage itself, which gives the same model
 # (same seed and settings, deterministic on CPU; the runner refuses a base trained otherwise). A
 # run already started keeps what its config.json recorded, so that resuming it never counts as
-# another configuration.
+# another configuration. (bash 4.4 or later: mapfile, and empty arrays under `set -u`.)
 #   shared_base RUN_DIR BASE [BASE ...]   sets the array `shared` to the --set arguments for RUN_DIR
 shared_base() {
   local run=$1 recorded base
@@ -26,4 +26,20 @@ shared_base() {
 plain_bases() {
   local method
   for method in ft incloud joint lifelongpr; do echo "$1/$method-seed$2/stage_0.pt"; done
+}
+# The same from the batch's other sequences: synth-seq1 and synth-seq2 begin with the same
+# Oxford-like data, so a seed's plain first stage is the same model in both. Only a model file
+# that records the digest of its data is offered (the runner checks it against this run's; an
+# older file without one would be refused).
+#   other_bases OUT PROTOCOL SEED   prints the paths, one a line
+other_bases() {
+  local protocol base
+  for protocol in synth-seq1 synth-seq2; do
+    [ "$protocol" = "$2" ] && continue
+    for base in $(plain_bases "$1/$protocol" "$3"); do
+      if [ -f "$base" ] && python -c 'import sys, torch; state = torch.load(sys.argv[1], map_location="cpu", weights_only=True); sys.exit(0 if isinstance(state.get("data"), dict) else 1)' "$base" 2>/dev/null; then
+        echo "$base"
+      fi
+    done
+  done
 }

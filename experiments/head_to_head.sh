@@ -17,7 +17,7 @@ for protocol in $protocols; do
     # ft trains the base model (first stage) that incloud, joint and lifelongpr start from, as the
     # paper starts every method from one backbone trained on the first environment; ccl trains
     # its first stage with its own contrastive objective
-    mapfile -t bases < <(plain_bases "$out/$protocol" "$seed")
+    mapfile -t bases < <(plain_bases "$out/$protocol" "$seed"; other_bases "$out" "$protocol" "$seed")
     for method in $methods; do
       shared=()
       case $method in incloud|joint|lifelongpr) shared_base "$out/$protocol/$method-seed$seed" "${bases[@]}" ;; esac

@@ -210,6 +210,75 @@ def test_shared_base_model_gives_the_same_run(protocol, tmp_path, capsys):
     assert "own objective" in capsys.readouterr().err
 
 
+def _protocol_of(protocol: Path, tmp_path: Path, name: str, picks: list[int], rename_first: str | None = None) -> Path:
+    """A protocol of the tiny synth-seq1's environments ``picks``, named ``name`` (the first
+    environment renamed to ``rename_first`` when given: another data set under the same name)."""
+    import yaml
+
+    data = yaml.safe_load(protocol.read_text())
+    data["name"] = name
+    data["environments"] = [data["environments"][i] for i in picks]
+    if rename_first:
+        data["environments"][0]["name"] = rename_first
+    data["data_root"] = str(protocol.parent.resolve())
+    path = tmp_path / f"{name}.yaml"
+    path.write_text(yaml.safe_dump(data))
+    return path
+
+
+def test_a_base_model_from_another_protocol_serves_when_its_first_data_are_the_same(protocol, tmp_path, capsys):
+    """Both synthetic sequences begin with the same Oxford-like data set, so one plain first stage
+    serves both: a base from another protocol is taken when the digest of its first environment's
+    data, which every model file records, is this run's; another data set under the same name is
+    refused, and so is a model file of another protocol that records no digest."""
+    first = _protocol_of(protocol, tmp_path, "first", [0, 1])
+    second = _protocol_of(protocol, tmp_path, "second", [0, 2])
+    assert main(_run_args(first, "ft", tmp_path / "ft")) == 0
+    base = tmp_path / "ft" / "stage_0.pt"
+    stored = load_checkpoint(base)
+    assert stored["protocol"] == "first" and set(stored["data"]) == {stored["environments"][0]}
+    assert main(_run_args(second, "ft", tmp_path / "own")) == 0
+    assert main(_run_args(second, "ft", tmp_path / "shared", [f"base_model={base}"])) == 0
+    own = json.loads((tmp_path / "own" / "results.json").read_text())
+    shared = json.loads((tmp_path / "shared" / "results.json").read_text())
+    assert shared["recall_matrix"] == own["recall_matrix"]
+    capsys.readouterr()
+    other_data = _protocol_of(protocol, tmp_path, "third", [1, 2], rename_first=stored["environments"][0])
+    assert main(_run_args(other_data, "ft", tmp_path / "other", [f"base_model={base}"])) != 0
+    assert "other 'oxford' data than this run's" in capsys.readouterr().err
+    del stored["data"]
+    legacy = tmp_path / "legacy.pt"
+    save_checkpoint(legacy, stored)
+    assert main(_run_args(second, "ft", tmp_path / "legacy", [f"base_model={legacy}"])) != 0
+    assert "records no digest of its data" in capsys.readouterr().err
+    assert main(_run_args(first, "ft", tmp_path / "legacy-own", [f"base_model={legacy}"])) == 0
+
+
+def test_released_weights_imported_as_a_model_file_start_a_run(protocol, tmp_path, capsys):
+    """`import-weights` writes a model file with no training of ours in it: as base_model its
+    backbone is checked and its weights are the run's first stage, as docs/real-data.md says."""
+    from lifelongpr.models.imported import save_imported_model
+    from lifelongpr.models.registry import create_model, model_from_spec
+
+    two = _two_env_protocol(protocol, tmp_path)
+    assert main(_run_args(two, "ft", tmp_path / "ft")) == 0
+    trained = load_checkpoint(tmp_path / "ft" / "stage_0.pt")
+    backbone = model_from_spec(trained["model"])
+    backbone.load_state_dict({k[len("backbone."):]: v for k, v in trained["state"].items()})
+    save_imported_model(backbone, tmp_path / "imported.pt", "minkloc3d", "minkloc3d_baseline.pth")
+    assert main(_run_args(two, "incloud", tmp_path / "from-release", [f"base_model={tmp_path / 'imported.pt'}"])) == 0
+    assert main(_run_args(two, "incloud", tmp_path / "from-ft",
+                          [f"base_model={tmp_path / 'ft' / 'stage_0.pt'}"])) == 0
+    released = json.loads((tmp_path / "from-release" / "results.json").read_text())
+    from_ft = json.loads((tmp_path / "from-ft" / "results.json").read_text())
+    assert released["recall_matrix"] == from_ft["recall_matrix"]
+    capsys.readouterr()
+    # a backbone of another size is refused, naming what this run builds
+    save_imported_model(create_model("minkloc3d", planes=(16, 32, 32)), tmp_path / "small.pt", "minkloc3d", "other.pth")
+    assert main(_run_args(two, "incloud", tmp_path / "small", [f"base_model={tmp_path / 'small.pt'}"])) != 0
+    assert "this run builds" in capsys.readouterr().err
+
+
 def test_a_base_model_is_judged_by_its_first_stage_not_by_later_stage_settings(protocol, tmp_path, capsys):
     """A base trained under another later-stage rate (train.lr_scale) or other later-stage epochs
     (with train.first_stage_epochs fixing the first) is what this run's first stage would train,

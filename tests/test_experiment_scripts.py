@@ -54,3 +54,26 @@ def test_a_missing_base_falls_back_to_the_first_sibling_that_has_one(tmp_path):
     bases[0].parent.mkdir()
     bases[0].write_bytes(b"x")
     assert _shared(run, *bases) == ["--set", f"base_model={bases[0]}"]
+
+
+def test_bases_of_the_other_sequence_are_offered_only_when_they_record_their_data(tmp_path):
+    torch = __import__("pytest").importorskip("torch")
+    bindir = tmp_path / "bin"
+    bindir.mkdir()
+    # a wrapper, not a link: a link to a virtual environment's interpreter would leave the
+    # environment (and its torch) behind
+    (bindir / "python").write_text(f'#!/bin/sh\nexec "{sys.executable}" "$@"\n')
+    (bindir / "python").chmod(0o755)
+    for method, state in (("ft", {"kind": "model"}), ("incloud", {"kind": "model", "data": {"oxford": "ab"}})):
+        path = tmp_path / "synth-seq2" / f"{method}-seed1" / "stage_0.pt"
+        path.parent.mkdir(parents=True)
+        torch.save(state, path)
+
+    def offered(protocol: str) -> list[str]:
+        return subprocess.run(["bash", "-c", f'. "{SCRIPT}"; other_bases "$1" "$2" 1', "bash", str(tmp_path), protocol],
+                              check=True, capture_output=True, text=True,
+                              env={**os.environ, "PATH": f"{bindir}{os.pathsep}{os.environ['PATH']}"}).stdout.split()
+
+    # the FT file records no digest (an older model file): not offered; the InCloud one is
+    assert offered("synth-seq1") == [str(tmp_path / "synth-seq2" / "incloud-seed1" / "stage_0.pt")]
+    assert offered("synth-seq2") == []  # its own sequence's bases come from plain_bases

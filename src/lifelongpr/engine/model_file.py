@@ -3,7 +3,9 @@ from it.
 
 The file is a checkpoint (:mod:`.checkpoint`: atomic, digest-checked) of kind ``"model"``: the
 backbone's spec (name and config), the weights, the prompt module's config when there is one, the
-environments it was trained on, the protocol, the method and the run's configuration. It needs
+environments it was trained on and the digest of their data
+(:func:`lifelongpr.data.protocol.data_fingerprint`), the protocol, the method and the run's
+configuration. It needs
 no run directory: ``eval``, ``query``, ``export`` and ``index`` read it alone.
 """
 
@@ -18,14 +20,17 @@ from .checkpoint import load_checkpoint, save_checkpoint
 
 
 def save_model_file(path: Path, model, *, prompt_cfg: dict | None, environments: list[str],
-                    protocol: str, method: str | None, config: dict) -> None:
-    """Write ``model`` (a ``PromptedModel``) as a model file at ``path``."""
+                    protocol: str, method: str | None, config: dict,
+                    data: dict[str, str | None] | None = None) -> None:
+    """Write ``model`` (a ``PromptedModel``) as a model file at ``path``; ``data``: the digest of
+    each environment's data it was trained on."""
     from ..models.registry import model_spec
 
     save_checkpoint(path, {
         "kind": "model", "model": model_spec(model.backbone), "state": model.state_dict(),
         "prompt": prompt_cfg if model.prompt is not None else None,
-        "environments": environments, "protocol": protocol, "method": method, "config": config,
+        "environments": environments, "data": data, "protocol": protocol, "method": method,
+        "config": config,
     })
 
 

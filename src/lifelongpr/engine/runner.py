@@ -28,8 +28,8 @@ from .devices import resolve_device, resolve_precision, set_deterministic
 from .distributed import DistributedContext
 from ..lock import hold_run_directory, remove_stale_temporaries
 from .components import create_strategy
-from .model_file import prepare_model_for_state, save_model_file
-from .run_checks import check_run_config, warn_without_negatives
+from .model_file import load_trained_model, prepare_model_for_state, save_model_file
+from .run_checks import check_run_config, check_schedule, check_train_settings, warn_without_negatives
 from .run_files import (CHECKPOINT_FILE, MODEL_FILE, RESULTS_FILE, load_results, results_markdown,
                         write_json_atomic)
 from .plan import plan_summary, training_plan
@@ -37,6 +37,11 @@ from .signals import interruptible
 from .trainer import Trainer, TrainingDiverged, derive_seed
 
 log = logging.getLogger(__name__)
+
+# LifelongRun, and the names callers imported from here before they moved to modules of their own
+__all__ = ["LifelongRun", "load_trained_model", "prepare_model_for_state", "check_run_config",
+           "check_schedule", "check_train_settings", "load_results", "write_json_atomic",
+           "RESULTS_FILE", "CHECKPOINT_FILE", "MODEL_FILE"]
 
 
 # Keys (dotted) that may differ between a run and its resumption without changing its results.
@@ -416,8 +421,11 @@ class LifelongRun:
 
     def _load_base_model(self, model) -> dict:
         """The weights of ``cfg.base_model``, checked to be what this run's first stage would
-        train: a plain first stage, the same first environment, backbone, seed and ``train``
-        settings. Anything else is refused, naming what differs."""
+        train: a plain first stage, the same first environment (its name, and its data where the
+        base records their digest), backbone, seed and ``train`` settings. Anything else is
+        refused, naming what differs. A model imported from released weights (``lifelongpr
+        import-weights``) records no training of ours: only its backbone is checked, and the
+        log says that its training is the release's."""
         from ..models.registry import model_spec
         from ..strategies import strategy_class
 
@@ -430,16 +438,23 @@ class LifelongRun:
         if state.get("kind") != "model":
             raise CheckpointError(f"{path}: base_model must be a model file (a run's stage_0.pt), "
                                   f"not a run checkpoint")
-        first = self.protocol.names[0]
-        if state.get("environments") != [first]:
-            raise CheckpointError(f"{path}: trained on {state.get('environments')}; base_model needs a "
-                                  f"model trained on the first environment only ({first!r})")
         if state.get("prompt"):
             raise CheckpointError(f"{path}: has a prompt module; a base model is a plain backbone")
         if state.get("model") != model_spec(model.backbone):
             raise CheckpointError(f"{path}: a {state.get('model', {}).get('name')} model with "
                                   f"{state.get('model', {}).get('config')}; this run builds "
                                   f"{model_spec(model.backbone)}")
+        first = self.protocol.names[0]
+        imported = state.get("imported")
+        if isinstance(imported, dict):
+            log.info("base model %s: imported from %s (%s weights); its training is the release's, "
+                     "not checked against this run's settings", path, imported.get("file"),
+                     imported.get("format"))
+            return state["state"]
+        if state.get("environments") != [first]:
+            raise CheckpointError(f"{path}: trained on {state.get('environments')}; base_model needs a "
+                                  f"model trained on the first environment only ({first!r})")
+        self._check_base_data(path, state, first)
         stored = state.get("config") or {}
         base_method = (stored.get("method") or {}).get("name")
         base_class = strategy_class(base_method) if isinstance(base_method, str) else None
@@ -451,6 +466,25 @@ class LifelongRun:
             raise CheckpointError(f"{path}: its first stage was trained with other settings (keys "
                                   f"that differ: {', '.join(differ)}); train the first stage instead")
         return state["state"]
+
+    def _check_base_data(self, path: Path, state: dict, first: str) -> None:
+        """The base trained on this run's first-environment data: its recorded digest is this
+        run's (a base from another protocol whose first environment is the same data set, the
+        Oxford-like domain that begins both synthetic sequences, is then the same first stage).
+        A model file without a digest (written before the digest was recorded) is taken from its
+        own protocol only."""
+        ours = self.data_fingerprint().get(first)
+        recorded = state.get("data")
+        if isinstance(recorded, dict):
+            if recorded.get(first) != ours:
+                raise CheckpointError(f"{path}: trained on other {first!r} data than this run's "
+                                      f"(data digest {recorded.get(first)} there, {ours} here); "
+                                      f"train the first stage instead")
+        elif state.get("protocol") != self.protocol.name:
+            raise CheckpointError(f"{path}: written for protocol {state.get('protocol')!r} and "
+                                  f"records no digest of its data, so it is not known to have "
+                                  f"trained on this run's {first!r} data; train the first stage "
+                                  f"instead")
 
     def _first_stage_differences(self, stored: dict) -> list[str]:
         """The settings under which a base model's run (``stored``, its config) would have trained
@@ -514,6 +548,7 @@ class LifelongRun:
     def _save_model(self, model, path: Path, environments: list[str]) -> None:
         if not self.dist.is_main:
             return
+        fingerprint = self.data_fingerprint()
         save_model_file(path, model, prompt_cfg=self._prompt_cfg(), environments=environments,
                         protocol=self.protocol.name, method=self.cfg.method.get("name"),
-                        config=self.config_dict)
+                        config=self.config_dict, data={n: fingerprint.get(n) for n in environments})
