@@ -19,7 +19,7 @@ settings() {  # the --set overrides of a row, on top of the shipped lifelongpr-p
     plus-float16) echo "method.replay_storage=float16" ;;        # 2x the pairs
     plus-float32) echo "method.replay_storage=float32" ;;        # the faithful memory (a check)
     plus-teacher-prompt) echo "method.teacher_prompt=true" ;;
-    plus-infonce-*) echo "method.infonce_weight=${1#plus-infonce-}" ;;
+    plus-infonce-*) echo "method.infonce_weight=${1#plus-infonce-}" ;;  # W from infonce_sweep.sh
     *) echo "plus.sh: unknown row $1" >&2; exit 2 ;;
   esac
 }

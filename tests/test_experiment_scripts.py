@@ -77,3 +77,9 @@ def test_bases_of_the_other_sequence_are_offered_only_when_they_record_their_dat
     # the FT file records no digest (an older model file): not offered; the InCloud one is
     assert offered("synth-seq1") == [str(tmp_path / "synth-seq2" / "incloud-seed1" / "stage_0.pt")]
     assert offered("synth-seq2") == []  # its own sequence's bases come from plain_bases
+
+
+def test_every_batch_script_parses():
+    for script in sorted(SCRIPT.parent.glob("*.sh")):
+        done = subprocess.run(["bash", "-n", str(script)], capture_output=True, text=True)
+        assert done.returncode == 0, f"{script.name}: {done.stderr}"
