@@ -70,6 +70,17 @@ def _same(a: dict, b: dict) -> bool:
             and all(torch.equal(a["state"][k], b["state"][k]) for k in a["state"]))
 
 
+def _difference(a: dict, b: dict) -> str:
+    """What differs between two outcomes, for a failing assertion's message."""
+    if a["matrix"] != b["matrix"]:
+        return f"recall matrix {a['matrix']} after the kills, {b['matrix']} uninterrupted"
+    if a["metrics"] != b["metrics"]:
+        return f"metrics {a['metrics']} after the kills, {b['metrics']} uninterrupted"
+    differ = sorted(k for k in a["state"].keys() | b["state"].keys()
+                    if k not in a["state"] or k not in b["state"] or not torch.equal(a["state"][k], b["state"][k]))
+    return f"final weights differ in {len(differ)} tensors: {differ[:5]}"
+
+
 _REFERENCES: dict = {}
 
 
@@ -128,9 +139,10 @@ def _kill_and_resume(protocol, method, tmp_path, tmp_path_factory, seed):
     out = tmp_path / "killed"
     cmd = [sys.executable, "-m", "lifelongpr.cli"] + _args(protocol, method, out)
     landed = _kill_repeatedly(cmd, _epochs_done(out), seed)
-    assert landed == KILLS_PER_RUN
-    assert _same(_outcome(out), expected)
-    assert _no_temporary_files(out)
+    assert landed == KILLS_PER_RUN, f"{landed} of {KILLS_PER_RUN} kills landed before the run finished"
+    outcome = _outcome(out)
+    assert _same(outcome, expected), _difference(outcome, expected)
+    assert _no_temporary_files(out), sorted(str(p.relative_to(out)) for p in out.rglob("*.tmp"))
 
 
 def test_sigkill_at_random_moments_then_resume_is_identical_lifelongpr(protocol, tmp_path, tmp_path_factory):
