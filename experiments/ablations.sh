@@ -28,7 +28,7 @@ run() {  # name, then --set overrides
     --set "name=$name" "${sets[@]}"
 }
 for seed in $seeds; do
-mapfile -t bases < <(plain_bases "$h2h/synth-seq2" "$seed")
+mapfile -t bases < <(plain_bases "$h2h/synth-seq2" "$seed"; other_bases "$h2h" synth-seq2 "$seed")
 bases+=("$out/a-random-random-seed$seed/stage_0.pt")
 # Table 4: select / forget / InfoQ / prompt
 run a-random-random        memory.select=random memory.forget=random memory.infoq=false method.prompt=false

@@ -29,7 +29,7 @@ for protocol in $protocols; do
     for row in $rows; do
       sets=(--set "name=$row")
       for s in $(settings "$row"); do sets+=(--set "$s"); done
-      mapfile -t bases < <(plain_bases "$h2h/$protocol" "$seed")
+      mapfile -t bases < <(plain_bases "$h2h/$protocol" "$seed"; other_bases "$h2h" "$protocol" "$seed")
       shared_base "$out/$protocol/$row-seed$seed" "${bases[@]}"
       lifelongpr run --protocol "data/$protocol/protocol.yaml" --method lifelongpr-plus --backbone minkloc3d \
         --config configs/experiments/small.yaml --seed "$seed" --quiet \
