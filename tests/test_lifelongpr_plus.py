@@ -90,7 +90,7 @@ def test_pair_info_nce_by_hand():
     x = e.clone().requires_grad_(True)
     loss = pair_info_nce(x, pair_index, torch.zeros(4, 4, dtype=torch.bool))
     loss.backward()
-    assert float(loss) == 0.0 and x.grad is not None
+    assert float(loss.detach()) == 0.0 and x.grad is not None
     with pytest.raises(ValueError, match="temperature"):
         pair_info_nce(e, pair_index, negatives, 0.0)
 
