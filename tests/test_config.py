@@ -54,6 +54,19 @@ def test_yaml_typo_names_file_and_key(tmp_path):
     assert "bad.yaml" in str(err.value) and "train.epcohs" in str(err.value)
 
 
+def test_protocol_paths_below_a_folder_are_written_relative_to_it(tmp_path):
+    protocol = load_protocol("seq1", data_root=tmp_path / "data")
+    written = protocol.to_dict(relative_to=tmp_path)
+    assert written["data_root"] == "data"
+    oxford = written["environments"][0]
+    assert oxford["train"] == "data/" + protocol.environments[0].train.relative_to(tmp_path / "data").as_posix()
+    assert oxford["evaluation"][0]["database"].startswith("data/")
+    # the shipped YAML lies outside the folder: its absolute path is kept, not a ../ chain
+    assert written["source"] == str(protocol.source)
+    # without a folder every path is written as held (absolute)
+    assert protocol.to_dict()["data_root"] == str(tmp_path / "data")
+
+
 def test_shipped_protocols_load(tmp_path):
     for name in ("seq1", "seq2"):
         protocol = load_protocol(name, data_root=tmp_path)

@@ -120,6 +120,20 @@ def test_resume_after_sigkill_matches_uninterrupted_run(protocol, tmp_path):
     assert resumed == expected
 
 
+def test_config_json_names_the_data_relative_to_the_working_directory(protocol, tmp_path, monkeypatch):
+    # runs are committed under results/ with their config.json: it must hold no machine's paths
+    two = _two_env_protocol(protocol, tmp_path)
+    monkeypatch.chdir(protocol.parent.parent)
+    out = tmp_path / "run"
+    assert main(_run_args(two, "ft", out)) == 0
+    written = json.loads((out / "config.json").read_text())["protocol"]
+    folder = protocol.parent.name
+    assert written["data_root"] == folder
+    assert all(env["train"].startswith(folder + "/") for env in written["environments"])
+    assert not Path(written["source"]).is_absolute()
+    assert (Path.cwd() / written["source"]).resolve() == two.resolve()
+
+
 def test_resume_refuses_another_configuration(protocol, tmp_path, capsys):
     two = _two_env_protocol(protocol, tmp_path)
     out = tmp_path / "run"

@@ -100,19 +100,34 @@ class Protocol:
         raise ConfigError(f"protocol {self.name}: no environment {name!r} (environments: "
                           f"{', '.join(self.names)})")
 
-    def to_dict(self) -> dict:
+    def to_dict(self, relative_to: Path | str | None = None) -> dict:
+        """The protocol as JSON-ready data.
+
+        ``relative_to`` (a folder, usually the working directory a run starts from) writes the
+        paths below it relative to it, so that a run's config.json names its data the same way on
+        every machine that holds the project; paths outside it stay absolute."""
+        base = None if relative_to is None else Path(relative_to).resolve()
+
+        def show(path: Path) -> str:
+            if base is not None:
+                try:
+                    return Path(path).relative_to(base).as_posix()
+                except ValueError:
+                    pass  # outside the folder: the absolute path is all there is to say
+            return str(path)
+
         return {
             "name": self.name,
-            "source": str(self.source),
-            "data_root": str(self.data_root),
+            "source": show(self.source),
+            "data_root": show(self.data_root),
             "environments": [
                 {
                     "name": env.name,
-                    "root": str(env.root),
-                    "train": str(env.train),
+                    "root": show(env.root),
+                    "train": show(env.train),
                     "evaluation": [
-                        {"name": ev.name, "mode": ev.mode, "database": str(ev.database),
-                         "query": None if ev.query is None else str(ev.query)}
+                        {"name": ev.name, "mode": ev.mode, "database": show(ev.database),
+                         "query": None if ev.query is None else show(ev.query)}
                         for ev in env.evaluation
                     ],
                     "thresholds": dataclasses.asdict(env.thresholds),

@@ -167,7 +167,10 @@ class LifelongRun:
                 remove_stale_temporaries(self.out)  # what a killed predecessor was writing
                 write_json_atomic(self.out / "config.json",
                                   {"config": self.config_dict, "environments": self.protocol.names,
-                                   "protocol": self.protocol.to_dict(),
+                                   # relative to where the run starts (the project, for the
+                                   # batch scripts), so committed configurations hold no
+                                   # machine's paths
+                                   "protocol": self.protocol.to_dict(relative_to=Path.cwd()),
                                    "data": self.data_fingerprint()})
             self.dist.barrier()
             if self.cfg.threads > 0:
