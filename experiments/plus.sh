@@ -11,7 +11,7 @@ set -euo pipefail
 out=${1:-results/plus}
 seeds=${2:-"0 1 2 3 4"}
 protocols=${3:-"synth-seq1 synth-seq2"}
-rows=${4:-"plus plus-float16 plus-teacher-prompt"}
+rows=${4:-"plus plus-float16 plus-teacher-prompt plus-pool pool-float32"}
 h2h=${H2H:-results/head_to_head}
 settings() {  # the --set overrides of a row, on top of the shipped lifelongpr-plus settings
   case $1 in
@@ -19,6 +19,10 @@ settings() {  # the --set overrides of a row, on top of the shipped lifelongpr-p
     plus-float16) echo "method.replay_storage=float16" ;;        # 2x the pairs
     plus-float32) echo "method.replay_storage=float32" ;;        # the faithful memory (a check)
     plus-teacher-prompt) echo "method.teacher_prompt=true" ;;
+    # a prompt module per environment, routed by keys, the teacher with each sample's own prompt
+    plus-pool) echo "method.prompt_pool=true method.teacher_prompt=true" ;;
+    # the pool alone, on the faithful float32 memory: what the pool does without the extra pairs
+    pool-float32) echo "method.replay_storage=float32 method.prompt_pool=true method.teacher_prompt=true" ;;
     plus-infonce-*) echo "method.infonce_weight=${1#plus-infonce-}" ;;  # W from infonce_sweep.sh
     *) echo "plus.sh: unknown row $1" >&2; exit 2 ;;
   esac

@@ -39,3 +39,23 @@ def run_arguments(protocol, method, out, backbone="pointnetvlad", extra=()) -> l
     for item in FAST_SETTINGS + list(extra):
         args += ["--set", item]
     return args
+
+
+def stop_run_after_saves(monkeypatch, saves: int) -> None:
+    """The next run stops, as by SIGTERM, right after writing its ``saves``-th checkpoint
+    (``monkeypatch.undo()`` ends the patch)."""
+    import signal
+
+    from lifelongpr.engine.runner import LifelongRun
+    from lifelongpr.engine.signals import RunInterrupted
+
+    real_save = LifelongRun._save
+    count = {"n": 0}
+
+    def save_then_stop(self, **kwargs):
+        real_save(self, **kwargs)
+        count["n"] += 1
+        if count["n"] == saves:
+            raise RunInterrupted(signal.SIGTERM)
+
+    monkeypatch.setattr(LifelongRun, "_save", save_then_stop)

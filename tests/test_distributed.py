@@ -55,10 +55,14 @@ def _global_batch_worker(rank, world, init_file, out_dir):
         split = distributed.batch_split()
         emb = split(model, x)
         small = split(model, x[:1])  # fewer rows than ranks: described whole on every rank
+        # a per-cloud keyword tensor (a prompt pool's routes) is sliced with the rows
+        scaled = split(lambda rows, weight: model(rows) * weight[:, None], x,
+                       weight=torch.arange(1.0, 11.0))
     loss, _ = BatchHardTripletLoss(margin=0.5)(emb, pos, neg)
     (loss + small.square().sum()).backward()
     ctx.sum_gradients(list(model.parameters()))
-    torch.save({"loss": loss.detach(), "grad": model.weight.grad, "emb": emb.detach()},
+    torch.save({"loss": loss.detach(), "grad": model.weight.grad, "emb": emb.detach(),
+                "scaled": scaled.detach()},
                Path(out_dir) / f"rank{rank}.pt")
     dist.barrier()
     dist.destroy_process_group()
@@ -76,6 +80,7 @@ def test_global_batch_gradients_equal_the_single_process_ones(tmp_path):
     for rank in range(2):
         got = torch.load(tmp_path / f"rank{rank}.pt")
         torch.testing.assert_close(got["emb"], emb.detach())  # every rank sees the global batch
+        torch.testing.assert_close(got["scaled"], emb.detach() * torch.arange(1.0, 11.0)[:, None])
         torch.testing.assert_close(got["loss"], loss.detach())
         torch.testing.assert_close(got["grad"], model.weight.grad)
 

@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from conftest import stop_run_after_saves
 
 from lifelongpr.cli import main
 from lifelongpr.engine.checkpoint import load_checkpoint, previous_path
@@ -358,19 +359,7 @@ def _refusal_lines(stderr: str) -> list[str]:
 
 def _interrupted_run(protocol, out, monkeypatch, saves: int):
     """A run stopped (as by SIGTERM) after its ``saves``-th checkpoint."""
-    from lifelongpr.engine.runner import LifelongRun
-    from lifelongpr.engine.signals import RunInterrupted
-
-    real_save = LifelongRun._save
-    count = {"n": 0}
-
-    def save_then_stop(self, **kwargs):
-        real_save(self, **kwargs)
-        count["n"] += 1
-        if count["n"] == saves:
-            raise RunInterrupted(signal.SIGTERM)
-
-    monkeypatch.setattr(LifelongRun, "_save", save_then_stop)
+    stop_run_after_saves(monkeypatch, saves)
     assert main(_args(protocol, "ft", out)) == 128 + signal.SIGTERM
     monkeypatch.undo()
 

@@ -124,7 +124,8 @@ def test_shipped_settings_are_the_faithful_methods_plus_its_own():
     faithful = yaml.safe_load((methods / "lifelongpr.yaml").read_text())
     plus = yaml.safe_load((methods / "lifelongpr-plus.yaml").read_text())
     assert plus["memory"] == faithful["memory"]
-    own = {"name", "replay_storage", "memory_budget_bytes", "infonce_weight", "infonce_temperature"}
+    own = {"name", "replay_storage", "memory_budget_bytes", "infonce_weight", "infonce_temperature",
+           "prompt_pool"}
     assert {k: v for k, v in plus["method"].items() if k not in own} == \
         {k: v for k, v in faithful["method"].items() if k != "name"}
 

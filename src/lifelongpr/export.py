@@ -45,6 +45,13 @@ def _backbone_name(model: nn.Module) -> str:
 
 
 def _prepare(model: nn.Module, batch: int, points: int) -> tuple[DescriptorGraph, torch.Tensor]:
+    from .models.prompt_pool import PromptPool
+
+    if isinstance(getattr(model, "prompt", None), PromptPool):
+        raise LifelongPRError("a model with a prompt pool (lifelongpr-plus, method.prompt_pool) "
+                              "cannot be exported: each cloud picks its prompt module by a "
+                              "data-dependent choice, which a fixed graph cannot hold; run it in "
+                              "Python with lifelongpr.PlaceRecognizer")
     name = _backbone_name(model)
     if name in NOT_EXPORTABLE:
         raise LifelongPRError(f"{name} cannot be exported: {NOT_EXPORTABLE[name]}")

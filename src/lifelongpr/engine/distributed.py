@@ -132,6 +132,8 @@ class SplitBatches:
         self.ctx = ctx
 
     def __call__(self, forward, clouds: torch.Tensor, *args, **kwargs) -> torch.Tensor:
+        """``kwargs`` that are tensors with a row per cloud (a prompt pool's ``routes``) are
+        sliced with the clouds."""
         n = clouds.shape[0]
         world = self.ctx.world_size
         if n < world:
@@ -139,7 +141,10 @@ class SplitBatches:
             # it, and its gradient is taken 1/N on each so that the sum over ranks counts it once
             full = forward(clouds, *args, **kwargs)
             return full / world + (full - full / world).detach()
-        local = forward(clouds[self.ctx.slice_rows(n)], *args, **kwargs)
+        rows = self.ctx.slice_rows(n)
+        kwargs = {key: value[rows] if isinstance(value, torch.Tensor) and value.dim() > 0
+                  and value.shape[0] == n else value for key, value in kwargs.items()}
+        local = forward(clouds[rows], *args, **kwargs)
         return gather_rows(local, self.ctx, n)
 
 

@@ -273,6 +273,12 @@ class LifelongRun:
                                        self.precision, progress=label if self.progress else None,
                                        cache=eval_cache)
 
+        def describe_with(module, paths):
+            # float32 whatever the run's precision: what it computes (a prompt pool's keys) must
+            # not depend on the arithmetic the model trains in
+            return compute_descriptors(module.to(self.device), list(paths), self.device,
+                                       cfg.train.eval_batch_size, "fp32", cache=eval_cache)
+
         stage_bar = progress_bar(range(T), enabled=self.progress, initial=stage,
                                  desc=f"{cfg.method.get('name')} {self.protocol.name}")
         while stage < T:
@@ -328,6 +334,7 @@ class LifelongRun:
                         + ": lower train.lr (or set train.grad_clip) and run again") from None
                 phase_index += 1
                 phase_state = None
+            self.strategy.after_training(ctx, [t.path for t in tuples_of(stage)], describe_with)
             train_seconds = time.perf_counter() - started
 
             # evaluate every environment seen so far: row `stage` of the recall matrix
@@ -523,10 +530,7 @@ class LifelongRun:
         return differ
 
     def _prompt_cfg(self) -> dict:
-        params = getattr(self.strategy, "params", None)
-        if params is not None and hasattr(params, "num_prompts"):
-            return {"num_prompts": params.num_prompts, "dim": params.prompt_width}
-        return {}
+        return self.strategy.prompt_settings()
 
     def _memory_features(self, model, describe, tuples) -> np.ndarray:
         """The current model's L2-normalised descriptors of the environment's training submaps."""

@@ -46,8 +46,11 @@ def set_phase_trainable(model: torch.nn.Module, phase: Phase) -> None:
         p.requires_grad_(train_backbone)
     backbone.train(train_backbone)
     if prompt is not None:
+        # a prompt pool trains its newest entry only: the older ones stay as their stages left them
+        chosen = getattr(prompt, "trainable_parameters", prompt.parameters)()
+        chosen_ids = {id(p) for p in chosen} if train_prompt else set()
         for p in prompt.parameters():
-            p.requires_grad_(train_prompt)
+            p.requires_grad_(id(p) in chosen_ids)
         prompt.train(train_prompt)
 
 

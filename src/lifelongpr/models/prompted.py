@@ -21,22 +21,40 @@ class PromptedModel(nn.Module):
         self.backbone = backbone
         self.prompt = prompt
 
-    def forward(self, clouds: torch.Tensor, use_prompt: bool = True) -> torch.Tensor:
+    def forward(self, clouds: torch.Tensor, use_prompt: bool = True,
+                routes: torch.Tensor | None = None) -> torch.Tensor:
+        """Descriptors (B, d). ``routes`` (B,): each cloud's entry of a prompt pool (training, where
+        a sample's environment is known); without them a pool matches its keys."""
         from ..engine.distributed import batch_split
 
         split = batch_split()  # a training step of a multi-process run: this rank's share
         if split is not None:
-            return split(self._describe, clouds, use_prompt)
-        return self._describe(clouds, use_prompt)
+            return split(self._describe, clouds, use_prompt, routes=routes)
+        return self._describe(clouds, use_prompt, routes=routes)
 
-    def _describe(self, clouds: torch.Tensor, use_prompt: bool) -> torch.Tensor:
-        prompt = self.prompt(clouds) if (use_prompt and self.prompt is not None) else None
+    def _describe(self, clouds: torch.Tensor, use_prompt: bool,
+                  routes: torch.Tensor | None = None) -> torch.Tensor:
+        if not use_prompt or self.prompt is None:
+            prompt = None
+        elif routes is not None:
+            from .prompt_pool import PromptPool
+
+            if not isinstance(self.prompt, PromptPool):
+                raise TypeError("routes are given, but the model's prompt module is not a pool")
+            prompt = self.prompt(clouds, routes=routes)
+        else:
+            prompt = self.prompt(clouds)
         return self.backbone(clouds, prompt)
 
-    def add_prompt(self, **prompt_cfg) -> None:
-        """Attach a fresh prompt module sized for this backbone (a no-op if one exists)."""
+    def add_prompt(self, kind: str = "single", **prompt_cfg) -> None:
+        """Attach a fresh prompt module sized for this backbone (a no-op if one exists):
+        ``kind="single"`` LifelongPR's one module, ``"pool"`` a :class:`~.prompt_pool.PromptPool`."""
         if self.prompt is None:
             from .prompt import PromptModule
+            from .prompt_pool import PromptPool
 
+            if kind not in ("single", "pool"):
+                raise ValueError(f"prompt kind {kind!r}: expected 'single' or 'pool'")
             device = next(self.backbone.parameters()).device
-            self.prompt = PromptModule(self.backbone.prompt_dim, **prompt_cfg).to(device)
+            build = PromptPool if kind == "pool" else PromptModule
+            self.prompt = build(self.backbone.prompt_dim, **prompt_cfg).to(device)

@@ -224,6 +224,18 @@ class Strategy:
     def before_stage(self, ctx: StageContext) -> None:
         """Called once when a stage starts (also on resume, before its remaining epochs)."""
 
+    def after_training(self, ctx: StageContext, training_paths: list[str],
+                       describe: Callable[[nn.Module, list[str]], Any]) -> None:
+        """Called once a stage's training is over (or its model came from a base model), before
+        its evaluation. ``training_paths``: the environment's training submaps;
+        ``describe(module, paths)`` runs a module over stored clouds (as read, no augmentation)
+        and gives its (M, d) outputs (a prompt pool's keys)."""
+
+    def prompt_settings(self) -> dict:
+        """How the model's prompt module is built (``PromptedModel.add_prompt``'s arguments; a
+        model file records them); {} for a strategy without one."""
+        return {}
+
     def before_phase(self, ctx: StageContext, phase: Phase, training_set) -> None:
         """Called when a phase starts, with the phase's ``TrainingSet`` (CCL fills its key bank)."""
 

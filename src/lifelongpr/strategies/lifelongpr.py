@@ -100,12 +100,15 @@ class LifelongPR(Strategy):
                                use_prompt=True)
         return [prompt, backbone]
 
+    def prompt_settings(self) -> dict:
+        return {"num_prompts": self.params.num_prompts, "dim": self.params.prompt_width}
+
     def before_stage(self, ctx: StageContext) -> None:
         if ctx.stage == 0:
             return
         ctx.teacher = self.make_teacher(ctx.model)
         if self.params.prompt:
-            ctx.model.add_prompt(num_prompts=self.params.num_prompts, dim=self.params.prompt_width)
+            ctx.model.add_prompt(**self.prompt_settings())
 
     def batch_loss(self, ctx: StageContext, phase: Phase, batch, epoch: int):
         embeddings = ctx.model(batch.clouds, use_prompt=phase.use_prompt)
@@ -117,7 +120,7 @@ class LifelongPR(Strategy):
         replay = batch.is_replay
         if ctx.teacher is not None and self.params.lambda_kd > 0 and int(replay.sum()) >= 3:
             with torch.no_grad():
-                old = ctx.teacher(batch.clouds[replay], use_prompt=self.params.teacher_prompt)
+                old = self.teacher_descriptors(ctx, batch, replay)
             kd = structure_distillation(embeddings[replay].float(), old.float())
             weight = self.params.lambda_kd * (
                 relaxation_weight(epoch, phase.epochs) if self.params.relaxation else 1.0)
@@ -125,3 +128,7 @@ class LifelongPR(Strategy):
             stats["kd"] = float(kd.detach())
             stats["kd_weight"] = float(weight)
         return loss, stats
+
+    def teacher_descriptors(self, ctx: StageContext, batch, rows: torch.Tensor) -> torch.Tensor:
+        """The frozen previous model's descriptors of the batch's ``rows`` (the replayed ones)."""
+        return ctx.teacher(batch.clouds[rows], use_prompt=self.params.teacher_prompt)

@@ -16,6 +16,14 @@ can be switched back to the faithful behaviour, so its parts can be measured one
   matrix per batch. From the second stage on: the first stage stays the plain base model that
   every method starts from.
 - ``teacher_prompt`` (the faithful method's setting): the teacher runs with its prompt.
+- ``prompt_pool``: one prompt module per environment instead of one for all
+  (:mod:`lifelongpr.models.prompt_pool`): stage t trains a fresh module of its own (zero output at
+  first, as the faithful one starts), the older modules stay frozen, and each cloud is routed by
+  the keys (a parameter-free signature of the cloud against each environment's training
+  signatures) at inference, by the environment its sample comes from in training (a replayed
+  sample's, stored with it). With ``teacher_prompt`` the teacher runs each replayed sample with
+  that sample's own prompt. The training compute is the faithful one's: each cloud goes through
+  one prompt module.
 
 Nothing here uses test data or environment labels at inference.
 """
@@ -29,8 +37,9 @@ import torch
 
 from ..data.cloud_storage import check_storage, memory_bytes, pairs_in_budget
 from ..data.clouds import POINTS_PER_SUBMAP
-from ..errors import ConfigError
+from ..errors import CheckpointError, ConfigError
 from ..losses.pair_contrastive import pair_info_nce
+from ..models.cloud_signature import CloudSignature
 from .base import Phase, StageContext
 from .lifelongpr import LifelongPR
 
@@ -45,6 +54,7 @@ class LifelongPRPlus(LifelongPR):
         memory_budget_bytes: int = 0  # 0: memory.k_total pairs of float32 clouds, the faithful size
         infonce_weight: float = 0.0
         infonce_temperature: float = 0.1
+        prompt_pool: bool = False
 
     def __init__(self, params: dict, train_cfg) -> None:
         super().__init__(params, train_cfg)
@@ -58,6 +68,11 @@ class LifelongPRPlus(LifelongPR):
         if not p.infonce_temperature > 0:
             raise ConfigError(f"method.infonce_temperature: expected a temperature > 0, got "
                               f"{p.infonce_temperature!r}")
+        if p.prompt_pool and not p.prompt:
+            raise ConfigError("method.prompt_pool: a pool of prompts needs method.prompt=true")
+        # the first environment's training signatures, kept until the pool exists (stage 1)
+        self._first_env: str | None = None
+        self._first_signatures: torch.Tensor | None = None
 
     def memory_layout(self, k_total: int) -> tuple[int, str]:
         p = self.params
@@ -81,3 +96,64 @@ class LifelongPRPlus(LifelongPR):
         return loss, stats
 
 
+
+    # ---- the prompt pool -------------------------------------------------------------------
+
+    def prompt_settings(self) -> dict:
+        settings = super().prompt_settings()
+        return {"kind": "pool", **settings} if self.params.prompt_pool else settings
+
+    def before_stage(self, ctx: StageContext) -> None:
+        super().before_stage(ctx)  # the teacher (with the pool as the last stage left it)
+        if ctx.stage == 0 or not self.params.prompt_pool:
+            return
+        pool = ctx.model.prompt
+        if not pool.names:  # stage 1: the first environment's entry, the backbone alone
+            if self._first_signatures is None:
+                raise CheckpointError("lifelongpr-plus: the prompt pool needs the first "
+                                      "environment's key, which this run's state does not hold")
+            pool.add_entry(self._first_env, with_prompt=False)
+            pool.set_key(self._first_env, self._first_signatures)
+        if ctx.env not in pool.names:  # (resumed inside the stage, the entry is there already)
+            pool.add_entry(ctx.env)
+
+    def after_training(self, ctx: StageContext, training_paths, describe) -> None:
+        if not self.params.prompt_pool:
+            return
+        signatures = torch.as_tensor(describe(CloudSignature(), training_paths))
+        if ctx.stage == 0:
+            self._first_env, self._first_signatures = ctx.env, signatures
+        else:
+            ctx.model.prompt.set_key(ctx.env, signatures)
+
+    def _routes(self, model, batch, rows: torch.Tensor | None = None) -> torch.Tensor | None:
+        """Each sample's own pool entry (the environment it comes from), or None without a pool."""
+        if not self.params.prompt_pool or model.prompt is None:
+            return None
+        names = batch.environment
+        if rows is not None:
+            names = [name for name, keep in zip(names, rows.tolist()) if keep]
+        return torch.tensor([model.prompt.index(name) for name in names], dtype=torch.int64,
+                            device=batch.clouds.device)
+
+    def batch_loss(self, ctx: StageContext, phase: Phase, batch, epoch: int):
+        routes = self._routes(ctx.model, batch) if phase.use_prompt else None
+        embeddings = ctx.model(batch.clouds, use_prompt=phase.use_prompt, routes=routes)
+        return self.loss_of(ctx, phase, batch, epoch, embeddings)
+
+    def teacher_descriptors(self, ctx: StageContext, batch, rows: torch.Tensor) -> torch.Tensor:
+        routes = self._routes(ctx.teacher, batch, rows) if self.params.teacher_prompt else None
+        return ctx.teacher(batch.clouds[rows], use_prompt=self.params.teacher_prompt, routes=routes)
+
+    def state_dict(self) -> dict:
+        state = super().state_dict()
+        if self._first_signatures is not None:
+            state["first_env"] = self._first_env
+            state["first_signatures"] = self._first_signatures
+        return state
+
+    def load_state_dict(self, state: dict) -> None:
+        super().load_state_dict(state)
+        if state.get("first_signatures") is not None:
+            self._first_env = state["first_env"]
+            self._first_signatures = torch.as_tensor(state["first_signatures"])

@@ -23,6 +23,7 @@ method:
   memory_budget_bytes: 0    # 0: memory.k_total place pairs of float32 clouds, the faithful size
   infonce_weight: 0.0       # an in-batch InfoNCE term beside the triplet loss (0: off)
   infonce_temperature: 0.1
+  prompt_pool: false        # one prompt module per environment, routed by keys (true: on)
 memory:
   k_total: 256
   select: greedy
