@@ -20,7 +20,7 @@ QUANTILES = (0.1, 0.25, 0.5, 0.75, 0.9)
 # centred and scaled into it): cells per side of the 2-D (x, y) and 3-D grids.
 GRID_2D = (16, 32)
 GRID_3D = (8, 16)
-SIGNATURE_DIM = 2 * len(QUANTILES) + 3 + 3 + len(GRID_2D) + len(GRID_3D)
+SIGNATURE_DIM = 2 * len(QUANTILES) + 3 + 3 + len(GRID_2D) + len(GRID_3D) + 6
 
 
 def _occupied_fraction(cells: torch.Tensor, num_cells: int) -> torch.Tensor:
@@ -42,7 +42,14 @@ def cloud_signature(clouds: torch.Tensor) -> torch.Tensor:
     - the standard deviation along x, y, z (3);
     - the eigenvalues of the points' covariance, largest first, over their sum (3: linear,
       planar or spread out);
-    - the fraction of occupied cells of 2-D grids (16 and 32 cells a side) and 3-D grids (8 and 16).
+    - the fraction of occupied cells of 2-D grids (16 and 32 cells a side) and 3-D grids (8 and 16);
+    - the extent: the largest ``|x|``, ``|y|``, ``|z|``, the largest and the mean distance from the
+      origin, the largest horizontal range (6). Each benchmark normalises its submaps its own way
+      (a [-1, 1] box, the unit ball, a flattened height), which these keep.
+
+    The extent was added on synth-seq2's validation split (``lifelongpr validation-split``, keys
+    from the kept training submaps, routes of the held-out ones): routing accuracy 93.5% with it,
+    73.0% without (``python benchmarks/routing_accuracy.py``).
     """
     if not isinstance(clouds, torch.Tensor) or clouds.dim() != 3 or clouds.shape[-1] != 3:
         shape = tuple(clouds.shape) if isinstance(clouds, torch.Tensor) else type(clouds).__name__
@@ -65,6 +72,9 @@ def cloud_signature(clouds: torch.Tensor) -> torch.Tensor:
         cell = _cell_index(points, side)
         flat = (cell[..., 0] * side + cell[..., 1]) * side + cell[..., 2]
         parts.append(_occupied_fraction(flat, side ** 3).unsqueeze(1))
+    radius = points.norm(dim=-1)
+    parts += [points.abs().amax(dim=1), radius.amax(dim=1, keepdim=True),
+              radius.mean(dim=1, keepdim=True), horizontal.amax(dim=1, keepdim=True)]
     return torch.cat(parts, dim=1)
 
 
