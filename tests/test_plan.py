@@ -7,7 +7,6 @@ import pytest
 
 from lifelongpr.cli import main
 from lifelongpr.config import build_run_config, load_config
-from lifelongpr.errors import ConfigError
 
 PHASE_KEYS = {"name", "epochs", "lr", "milestones", "lr_gamma", "weight_decay", "optimizer", "trainable",
               "use_prompt"}

@@ -20,7 +20,6 @@ from lifelongpr.data import load_evaluation_sets, load_training_tuples
 from lifelongpr.data.clouds import POINTS_PER_SUBMAP, read_cloud, read_submap
 from lifelongpr.data.raw import read_poses, recipe_submap
 from lifelongpr.data.synth import recipes
-from lifelongpr.errors import DataError
 
 
 def _world(seed=0):

@@ -8,7 +8,7 @@ import pytest
 from lifelongpr.cli import main
 from lifelongpr.data.benchmark import TrainingTuple, load_evaluation_sets, load_training_tuples
 from lifelongpr.data.protocol import check_protocol_data, load_protocol
-from lifelongpr.data.validation import split_validation, write_validation_protocol
+from lifelongpr.data.validation import split_validation
 from lifelongpr.errors import DataError
 
 
