@@ -10,43 +10,57 @@
 # report pairs the rows seed by seed. Resumable run by run. Row (f) writes into the head-to-head's
 # folder: run the two batches one after the other, not at once (a run directory is locked by the
 # process running it, and the second process would stop the batch there).
-#   bash experiments/ablations.sh [OUT] [SEEDS]      (H2H: the head-to-head's folder)
+#   bash experiments/ablations.sh [OUT] [SEEDS]      (H2H: the head-to-head's folder; JOBS=N: N
+#                                                    runs at once, experiments/jobs.sh)
 set -euo pipefail
 . "$(dirname "$0")/base_model.sh"
+. "$(dirname "$0")/jobs.sh"
 out=${1:-results/ablations}
 seeds=${2:-"0 1 2"}
 h2h=${H2H:-results/head_to_head}
 lifelongpr generate --protocol synth-seq2 --scale small --seed 0 --out data/synth-seq2
-run() {  # name, then --set overrides
-  local name=$1; shift
-  local sets=()
-  for s in "$@"; do sets+=(--set "$s"); done
-  shared_base "$out/$name-seed$seed" "${bases[@]}"
-  sets+=("${shared[@]}")
-  lifelongpr run --protocol data/synth-seq2/protocol.yaml --method lifelongpr --backbone minkloc3d \
-    --config configs/experiments/small.yaml --seed "$seed" --quiet --out "$out/$name-seed$seed" \
-    --set "name=$name" "${sets[@]}"
+# the --set overrides of a row
+settings() {
+  case $1 in
+    # Table 4: select / forget / InfoQ / prompt
+    a-random-random) echo "memory.select=random memory.forget=random memory.infoq=false method.prompt=false" ;;
+    b-random-greedy) echo "memory.select=random memory.forget=greedy memory.infoq=false method.prompt=false" ;;
+    c-greedy-random) echo "memory.select=greedy memory.forget=random memory.infoq=false method.prompt=false" ;;
+    d-greedy-greedy) echo "memory.select=greedy memory.forget=greedy memory.infoq=false method.prompt=false" ;;
+    e-greedy-infoq) echo "memory.select=greedy memory.forget=greedy memory.infoq=true method.prompt=false" ;;
+    # Table 5: the other training strategies (with the full replay selection)
+    strategy-one-stage) echo "method.training_strategy=one-stage" ;;
+    strategy-prompt-only) echo "method.training_strategy=prompt-only" ;;
+    # the diversity score without its feature term (the spatial term of Eq. 7 alone)
+    diversity-spatial) echo "memory.diversity=spatial" ;;
+    *) echo "ablations.sh: unknown row $1" >&2; exit 2 ;;
+  esac
 }
-for seed in $seeds; do
-mapfile -t bases < <(plain_bases "$h2h/synth-seq2" "$seed"; other_bases "$h2h" synth-seq2 "$seed")
-bases+=("$out/a-random-random-seed$seed/stage_0.pt")
-# Table 4: select / forget / InfoQ / prompt
-run a-random-random        memory.select=random memory.forget=random memory.infoq=false method.prompt=false
-run b-random-greedy        memory.select=random memory.forget=greedy memory.infoq=false method.prompt=false
-run c-greedy-random        memory.select=greedy memory.forget=random memory.infoq=false method.prompt=false
-run d-greedy-greedy        memory.select=greedy memory.forget=greedy memory.infoq=false method.prompt=false
-run e-greedy-infoq         memory.select=greedy memory.forget=greedy memory.infoq=true  method.prompt=false
-# row (f): the full method, two-stage training (Table 5's two-stage row): the head-to-head's run
-shared_base "$h2h/synth-seq2/lifelongpr-seed$seed" "${bases[@]}"
-lifelongpr run --protocol data/synth-seq2/protocol.yaml --method lifelongpr --backbone minkloc3d \
-  --config configs/experiments/small.yaml --seed "$seed" --quiet \
-  --out "$h2h/synth-seq2/lifelongpr-seed$seed" "${shared[@]}"
-# Table 5: the other training strategies (with the full replay selection)
-run strategy-one-stage     method.training_strategy=one-stage
-run strategy-prompt-only   method.training_strategy=prompt-only
-# the diversity score without its feature term (the spatial term of Eq. 7 alone)
-run diversity-spatial      memory.diversity=spatial
+# row by row, each over the seeds, row (a) first: with JOBS > 1 every seed's row (a) has started
+# (it trains the seed's base where the head-to-head's is gone) before the rows that load it.
+# Row f-full is the head-to-head's lifelongpr run.
+for row in a-random-random b-random-greedy c-greedy-random d-greedy-greedy e-greedy-infoq f-full \
+           strategy-one-stage strategy-prompt-only diversity-spatial; do
+  for seed in $seeds; do
+    wait_for_slot
+    mapfile -t bases < <(plain_bases "$h2h/synth-seq2" "$seed"; other_bases "$h2h" synth-seq2 "$seed")
+    bases+=("$out/a-random-random-seed$seed/stage_0.pt")
+    if [ "$row" = f-full ]; then
+      shared_base "$h2h/synth-seq2/lifelongpr-seed$seed" "${bases[@]}"
+      start_job lifelongpr run --protocol data/synth-seq2/protocol.yaml --method lifelongpr --backbone minkloc3d \
+        --config configs/experiments/small.yaml --seed "$seed" --quiet \
+        --out "$h2h/synth-seq2/lifelongpr-seed$seed" "${shared[@]}"
+      continue
+    fi
+    sets=(--set "name=$row")
+    for s in $(settings "$row"); do sets+=(--set "$s"); done
+    shared_base "$out/$row-seed$seed" "${bases[@]}"
+    start_job lifelongpr run --protocol data/synth-seq2/protocol.yaml --method lifelongpr --backbone minkloc3d \
+      --config configs/experiments/small.yaml --seed "$seed" --quiet --out "$out/$row-seed$seed" \
+      "${sets[@]}" "${shared[@]}"
+  done
 done
+finish_jobs
 full=()
 for seed in $seeds; do full+=("$h2h/synth-seq2/lifelongpr-seed$seed"); done
 lifelongpr report "$out" "${full[@]}" --out "$out/report"

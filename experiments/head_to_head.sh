@@ -5,26 +5,35 @@
 #   bash experiments/head_to_head.sh [OUT] [SEEDS] [PROTOCOLS] [METHODS]
 # METHODS "ft joint" judges a benchmark setting by FT's forgetting and Joint's bound alone, as a
 # setting must be chosen without looking at the methods it is meant to compare.
+# JOBS=N runs N at once (experiments/jobs.sh).
 set -euo pipefail
 . "$(dirname "$0")/base_model.sh"
+. "$(dirname "$0")/jobs.sh"
 out=${1:-results/head_to_head}
 seeds=${2:-"0 1 2 3 4"}
 protocols=${3:-"synth-seq1 synth-seq2"}
 methods=${4:-"ft incloud joint ccl lifelongpr"}
 for protocol in $protocols; do
   lifelongpr generate --protocol "$protocol" --scale small --seed 0 --out "data/$protocol"
-  for seed in $seeds; do
-    # ft trains the base model (first stage) that incloud, joint and lifelongpr start from, as the
-    # paper starts every method from one backbone trained on the first environment; ccl trains
-    # its first stage with its own contrastive objective
-    mapfile -t bases < <(plain_bases "$out/$protocol" "$seed"; other_bases "$out" "$protocol" "$seed")
-    for method in $methods; do
+done
+for protocol in $protocols; do
+  # method by method, FT first: ft trains the base model (first stage) that incloud, joint and
+  # lifelongpr start from, as the paper starts every method from one backbone trained on the
+  # first environment, so with JOBS > 1 every seed's FT has started before the runs that load its
+  # base; ccl trains its first stage with its own contrastive objective
+  for method in $methods; do
+    for seed in $seeds; do
+      wait_for_slot
+      mapfile -t bases < <(plain_bases "$out/$protocol" "$seed"; other_bases "$out" "$protocol" "$seed")
       shared=()
       case $method in incloud|joint|lifelongpr) shared_base "$out/$protocol/$method-seed$seed" "${bases[@]}" ;; esac
-      lifelongpr run --protocol "data/$protocol/protocol.yaml" --method "$method" --backbone minkloc3d \
+      start_job lifelongpr run --protocol "data/$protocol/protocol.yaml" --method "$method" --backbone minkloc3d \
         --config configs/experiments/small.yaml --seed "$seed" --quiet \
         --out "$out/$protocol/$method-seed$seed" "${shared[@]}"
     done
   done
+done
+finish_jobs
+for protocol in $protocols; do
   lifelongpr report "$out/$protocol" --out "$out/$protocol/report"
 done

@@ -5,9 +5,10 @@
 # a sibling's where FT's is gone: experiments/base_model.sh),
 # so the runs differ only from the second environment on and pair with the head-to-head's
 # lifelongpr-seedS in one report. Resumable run by run.
-#   bash experiments/plus.sh [OUT] [SEEDS] [PROTOCOLS] [ROWS]
+#   bash experiments/plus.sh [OUT] [SEEDS] [PROTOCOLS] [ROWS]   (JOBS=N: N runs at once, jobs.sh)
 set -euo pipefail
 . "$(dirname "$0")/base_model.sh"
+. "$(dirname "$0")/jobs.sh"
 out=${1:-results/plus}
 seeds=${2:-"0 1 2 3 4"}
 protocols=${3:-"synth-seq1 synth-seq2"}
@@ -27,19 +28,30 @@ settings() {  # the --set overrides of a row, on top of the shipped lifelongpr-p
     *) echo "plus.sh: unknown row $1" >&2; exit 2 ;;
   esac
 }
+for row in $rows; do settings "$row" > /dev/null; done  # an unknown row stops the batch before any run
+read -r first_row _ <<< "$rows"
 for protocol in $protocols; do
   lifelongpr generate --protocol "$protocol" --scale small --seed 0 --out "data/$protocol"
-  for seed in $seeds; do
-    for row in $rows; do
+done
+for protocol in $protocols; do
+  # row by row, each over the seeds: with JOBS > 1 every seed's first row has started (it trains
+  # the seed's base where the head-to-head's is gone) before the rows that load it
+  for row in $rows; do
+    for seed in $seeds; do
       sets=(--set "name=$row")
       for s in $(settings "$row"); do sets+=(--set "$s"); done
+      wait_for_slot
       mapfile -t bases < <(plain_bases "$h2h/$protocol" "$seed"; other_bases "$h2h" "$protocol" "$seed")
+      bases+=("$out/$protocol/$first_row-seed$seed/stage_0.pt")
       shared_base "$out/$protocol/$row-seed$seed" "${bases[@]}"
-      lifelongpr run --protocol "data/$protocol/protocol.yaml" --method lifelongpr-plus --backbone minkloc3d \
+      start_job lifelongpr run --protocol "data/$protocol/protocol.yaml" --method lifelongpr-plus --backbone minkloc3d \
         --config configs/experiments/small.yaml --seed "$seed" --quiet \
         --out "$out/$protocol/$row-seed$seed" "${sets[@]}" "${shared[@]}"
     done
   done
+done
+finish_jobs
+for protocol in $protocols; do
   # with the faithful method's runs of the same seeds, so that summary.json pairs them
   lifelongpr report "$out/$protocol" "$h2h/$protocol" --out "$out/$protocol/report"
 done

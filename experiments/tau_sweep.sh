@@ -7,20 +7,25 @@
 # default (the negative radius, 50-60 m) keeps only 12-38% of the `small` scale's short routes,
 # and on 23-76 training submaps InfoQ is 1.0 everywhere, so every tau gives the same run.
 # Every seed gets its own run folders (tau-T-seedS).
-#   bash experiments/tau_sweep.sh [OUT] [SEEDS]
+#   bash experiments/tau_sweep.sh [OUT] [SEEDS]          (JOBS=N: N runs at once, experiments/jobs.sh)
 set -euo pipefail
 . "$(dirname "$0")/base_model.sh"
+. "$(dirname "$0")/jobs.sh"
 out=${1:-results/tau_sweep}
 seeds=${2:-"0 1 2"}
 lifelongpr generate --protocol synth-seq2 --scale small --seed 0 --out data/synth-seq2
 lifelongpr validation-split --protocol data/synth-seq2/protocol.yaml --out data/synth-seq2-val --buffer 25
-for seed in $seeds; do
-  for tau in 0.5 1 2 4 8 16; do
+# tau by tau, 0.5 first: with JOBS > 1 every seed's base-training run starts before the runs that
+# load its base
+for tau in 0.5 1 2 4 8 16; do
+  for seed in $seeds; do
+    wait_for_slot
     shared=()
     [ "$tau" = 0.5 ] || shared_base "$out/tau-$tau-seed$seed" "$out/tau-0.5-seed$seed/stage_0.pt"
-    lifelongpr run --protocol data/synth-seq2-val/protocol.yaml --method lifelongpr --backbone minkloc3d \
+    start_job lifelongpr run --protocol data/synth-seq2-val/protocol.yaml --method lifelongpr --backbone minkloc3d \
       --config configs/experiments/small.yaml --seed "$seed" --quiet --out "$out/tau-$tau-seed$seed" \
       --set memory.tau=$tau --set method.prompt=false --set "name=tau-$tau" "${shared[@]}"
   done
 done
+finish_jobs
 lifelongpr report "$out" --out "$out/report"

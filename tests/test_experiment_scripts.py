@@ -83,3 +83,148 @@ def test_every_batch_script_parses():
     for script in sorted(SCRIPT.parent.glob("*.sh")):
         done = subprocess.run(["bash", "-n", str(script)], capture_output=True, text=True)
         assert done.returncode == 0, f"{script.name}: {done.stderr}"
+
+
+# A stand-in for the `lifelongpr` command: logs each call with its torch thread setting, keeps a
+# count of the runs going at once (and its maximum), and writes a run's stage_0.pt first thing, as
+# a real run writes it when its first stage ends. RUN_HOLD names an --out whose run
+# waits for the --out named by RUN_AWAIT to start (so a batch that ran one run at a time would stop
+# there, not pass), or with RUN_AWAIT_GONE for that run's process to have ended and been collected;
+# RUN_FAIL names an --out whose run fails at once.
+FAKE_LIFELONGPR = r"""#!/usr/bin/env bash
+set -eu
+log=$FAKE_DIR/calls.log
+if [ "$1" != run ]; then echo "$1" >> "$log"; exit 0; fi
+out="" prev=""
+for arg in "$@"; do [ "$prev" = --out ] && out=$arg; prev=$arg; done
+bump() {
+  flock "$FAKE_DIR/lock" bash -c 'n=$(( $(cat "$1/running" 2>/dev/null || echo 0) + $2 )); echo $n > "$1/running"
+    [ $n -le $(cat "$1/most" 2>/dev/null || echo 0) ] || echo $n > "$1/most"' bash "$FAKE_DIR" "$1"
+}
+mkdir -p "$out"
+: > "$out/stage_0.pt"
+bump 1
+echo $$ > "$out/pid"
+touch "$out/started"
+echo "run $out threads=${OMP_NUM_THREADS:-unset} args=$*" >> "$log"
+gone() { [ -e "$1/pid" ] && ! kill -0 "$(cat "$1/pid")" 2>/dev/null; }
+if [ "$out" = "${RUN_HOLD:-}" ] && [ -n "${RUN_AWAIT:-}" ]; then
+  for _ in $(seq 600); do [ -e "$RUN_AWAIT/started" ] && break; sleep 0.1; done
+  [ -e "$RUN_AWAIT/started" ] || { bump -1; exit 7; }
+fi
+if [ "$out" = "${RUN_HOLD:-}" ] && [ -n "${RUN_AWAIT_GONE:-}" ]; then
+  for _ in $(seq 600); do gone "$RUN_AWAIT_GONE" && break; sleep 0.1; done
+  gone "$RUN_AWAIT_GONE" || { bump -1; exit 7; }
+fi
+bump -1
+[ "$out" != "${RUN_FAIL:-}" ] || exit 3
+echo "end $out" >> "$log"
+"""
+
+
+def _batch(tmp_path: Path, script: str, args: list[str], **env: str) -> tuple[subprocess.CompletedProcess, list[str]]:
+    fake = tmp_path / "fake"
+    fake.mkdir(exist_ok=True)
+    (fake / "lifelongpr").write_text(FAKE_LIFELONGPR)
+    (fake / "lifelongpr").chmod(0o755)
+    done = subprocess.run(["bash", str(SCRIPT.parent / script), *args], cwd=tmp_path, capture_output=True,
+                          text=True, timeout=300,
+                          env={**os.environ, "PATH": f"{fake}{os.pathsep}{os.environ['PATH']}",
+                               "FAKE_DIR": str(fake), **env})
+    calls = (fake / "calls.log").read_text().splitlines() if (fake / "calls.log").exists() else []
+    return done, calls
+
+
+def test_jobs_run_the_batch_two_at_a_time_with_bases_shared_and_the_report_last(tmp_path):
+    out = tmp_path / "h2h"
+    seq = out / "synth-seq1"
+    # FT's seed-0 run waits for seed 1's to start: one run at a time would stop there
+    done, calls = _batch(tmp_path, "head_to_head.sh", [str(out), "0 1", "synth-seq1", "ft incloud"],
+                         JOBS="2", THREADS="3", RUN_HOLD=str(seq / "ft-seed0"), RUN_AWAIT=str(seq / "ft-seed1"))
+    assert done.returncode == 0, done.stderr
+    runs = [c for c in calls if c.startswith("run ")]
+    assert [c.split()[1] for c in runs] == [str(seq / f"{m}-seed{s}") for m in ("ft", "incloud") for s in (0, 1)]
+    assert all("threads=3" in c for c in runs)
+    assert int((tmp_path / "fake" / "most").read_text()) == 2
+    # each InCloud run loads its seed's FT first stage, chosen when it started
+    for seed in (0, 1):
+        line = next(c for c in runs if c.split()[1].endswith(f"incloud-seed{seed}"))
+        assert f"--set base_model={seq}/ft-seed{seed}/stage_0.pt" in line
+    assert "base_model" not in " ".join(c for c in runs if "/ft-seed" in c.split()[1])
+    # generate first, the report after every run has ended
+    assert calls[0] == "generate" and calls[-1] == "report"
+    assert sum(c.startswith("end ") for c in calls[:-1]) == 4
+
+
+def test_a_failed_job_stops_new_starts_and_the_batch_but_not_the_runs_going(tmp_path):
+    out = tmp_path / "tau"
+    # seed 0's run fails while seed 1's goes on (until the failed process is gone)
+    done, calls = _batch(tmp_path, "tau_sweep.sh", [str(out), "0 1"], JOBS="2",
+                         RUN_FAIL=str(out / "tau-0.5-seed0"), RUN_HOLD=str(out / "tau-0.5-seed1"),
+                         RUN_AWAIT_GONE=str(out / "tau-0.5-seed0"))
+    assert done.returncode == 1
+    assert "failed" in done.stderr
+    started = [c.split()[1] for c in calls if c.startswith("run ")]
+    # the slot the failed run freed is not used: no run starts after it
+    assert started == [str(out / "tau-0.5-seed0"), str(out / "tau-0.5-seed1")]
+    assert calls[-1] == f"end {out / 'tau-0.5-seed1'}"  # the run going beside it finished
+    assert "report" not in calls
+
+
+def test_one_job_at_a_time_keeps_the_run_s_own_threads_and_stops_at_a_failure(tmp_path):
+    out = tmp_path / "tau"
+    done, calls = _batch(tmp_path, "tau_sweep.sh", [str(out), "0"], RUN_FAIL=str(out / "tau-1-seed0"))
+    assert done.returncode != 0
+    runs = [c for c in calls if c.startswith("run ")]
+    assert [c.split()[1] for c in runs] == [str(out / "tau-0.5-seed0"), str(out / "tau-1-seed0")]
+    assert all("threads=unset" in c for c in runs)
+    assert f"--set base_model={out}/tau-0.5-seed0/stage_0.pt" in runs[1]
+
+
+def test_bad_job_settings_are_refused_naming_them(tmp_path):
+    for env, name in (({"JOBS": "0"}, "JOBS=0"), ({"JOBS": "two"}, "JOBS=two"), ({"THREADS": "-1"}, "THREADS=-1")):
+        done, calls = _batch(tmp_path, "head_to_head.sh", [str(tmp_path / "h2h"), "0", "synth-seq1", "ft"], **env)
+        assert done.returncode == 2 and name in done.stderr and "positive integer" in done.stderr
+        assert calls == []
+
+
+def test_every_sweep_runs_through_the_job_slots_and_reports_last(tmp_path):
+    # script, its arguments, its runs of seed S (the base-training one first), the runs whose first
+    # stage the later runs of the seed may load
+    out = tmp_path / "out"
+    h2h = Path("results/head_to_head/synth-seq2")  # the default H2H, under the batch's folder
+    rows = ["a-random-random", "b-random-greedy", "c-greedy-random", "d-greedy-greedy", "e-greedy-infoq"]
+    cases = [
+        ("ablations.sh", [str(out / "abl"), "0 1"],
+         lambda s: [out / "abl" / f"{r}-seed{s}" for r in rows] + [h2h / f"lifelongpr-seed{s}"]
+         + [out / "abl" / f"{r}-seed{s}" for r in ("strategy-one-stage", "strategy-prompt-only", "diversity-spatial")],
+         # row (a)'s, or after row (f) ran, the head-to-head's (lifelongpr's plain first stage)
+         lambda s: (out / "abl" / f"a-random-random-seed{s}", h2h / f"lifelongpr-seed{s}")),
+        ("plus.sh", [str(out / "plus"), "0 1", "synth-seq2", "plus plus-pool"],
+         lambda s: [out / "plus" / "synth-seq2" / f"{r}-seed{s}" for r in ("plus", "plus-pool")],
+         lambda s: (out / "plus" / "synth-seq2" / f"plus-seed{s}",)),
+        ("infonce_sweep.sh", [str(out / "nce"), "0 1", "0 0.3"],
+         lambda s: [out / "nce" / f"infonce-{w}-seed{s}" for w in ("0", "0.3")],
+         lambda s: (out / "nce" / f"infonce-0-seed{s}",)),
+    ]
+    for script, args, expected, bases in cases:
+        folder = tmp_path / script.removesuffix(".sh")  # a folder of its own: no base left by another
+        folder.mkdir()
+        # the first run of seed 0 waits for seed 1's to start: both bases exist before any other run
+        done, calls = _batch(folder, script, args, JOBS="2", RUN_HOLD=str(expected(0)[0]),
+                             RUN_AWAIT=str(expected(1)[0]))
+        assert done.returncode == 0, f"{script}: {done.stderr}"
+        runs = [c for c in calls if c.startswith("run ")]
+        assert sorted(c.split()[1] for c in runs) == sorted(str(p) for s in (0, 1) for p in expected(s)), script
+        assert {c.split()[1] for c in runs[:2]} == {str(expected(0)[0]), str(expected(1)[0])}, script
+        assert calls[-1] == "report", script
+        for seed in (0, 1):  # every later run loads its seed's base instead of training its own
+            for c in runs:
+                if c.split()[1] in map(str, expected(seed)[1:]):
+                    assert any(f"--set base_model={b}/stage_0.pt" in c for b in bases(seed)), (script, c)
+
+
+def test_an_unknown_plus_row_stops_the_batch_before_any_run(tmp_path):
+    done, calls = _batch(tmp_path, "plus.sh", [str(tmp_path / "plus"), "0", "synth-seq2", "plus nonsense"])
+    assert done.returncode == 2 and "unknown row nonsense" in done.stderr
+    assert not [c for c in calls if c.startswith("run ")]
