@@ -149,6 +149,30 @@ def test_resume_refuses_another_configuration(protocol, tmp_path, capsys):
     assert "train.lr" in err and "memory.tau" in err
 
 
+def test_a_run_records_its_threads_and_warns_when_it_resumes_on_another_count(protocol, tmp_path, monkeypatch,
+                                                                               capsys):
+    """Float sums split over torch threads: 1 and 2 threads give other numbers over a run, so a
+    run resumed on another count is valid but not the uninterrupted one; it says so."""
+    from conftest import stop_run_after_saves
+
+    two = _two_env_protocol(protocol, tmp_path)
+    out = tmp_path / "run"
+    before = torch.get_num_threads()
+    try:
+        stop_run_after_saves(monkeypatch, 3)  # epochs 1 and 2 of the first stage, then its end
+        assert main(_run_args(two, "ft", out, ["threads=1"])) == 128 + signal.SIGTERM
+        monkeypatch.undo()
+        assert load_checkpoint(out / "checkpoint.pt")["threads"] == 1
+        capsys.readouterr()
+        assert main(_run_args(two, "ft", out, ["threads=2"])) == 0
+    finally:
+        torch.set_num_threads(before)
+    err = capsys.readouterr().err
+    assert "trained so far on 1 torch threads, continues on 2" in err and "threads=1" in err
+    results = json.loads((out / "results.json").read_text())
+    assert [s["threads"] for s in results["stages"]] == [1, 2] and results["threads"] == 2
+
+
 def test_a_finished_run_is_not_taken_for_a_run_on_changed_data(protocol, tmp_path, capsys):
     """A finished run is skipped only while its environments' pickles are those it used: data
     regenerated since (another generator format, other thresholds) is refused by name."""

@@ -44,7 +44,10 @@ __all__ = ["LifelongRun", "load_trained_model", "prepare_model_for_state", "chec
            "RESULTS_FILE", "CHECKPOINT_FILE", "MODEL_FILE"]
 
 
-# Keys (dotted) that may differ between a run and its resumption without changing its results.
+# Keys (dotted) that may differ between a run and its resumption: the run goes on and its results
+# stay valid. The device and the torch thread count change how float sums are split (1 and 2 CPU
+# threads give other numbers over a run), so a run continued on another one does not equal the
+# uninterrupted run to the digit: the runner records the thread count and warns when it changed.
 RESUME_FREE_KEYS = {"device", "threads", "train.num_workers", "log"}
 # the train keys that shape a stage's schedule: a base model is compared on the first stage's
 # planned schedule instead (Runner._first_stage_differences)
@@ -96,6 +99,7 @@ class LifelongRun:
         self.config_dict = to_dict(cfg)
         self.plan = training_plan(cfg, self.protocol.names, self.protocol.name, self.strategy)
         self._data_fingerprint: dict | None = None     # read once, when first needed
+        self.threads = torch.get_num_threads()  # read again when the run starts (cfg.threads)
 
     # ------------------------------------------------------------------------------------------
 
@@ -175,6 +179,7 @@ class LifelongRun:
             self.dist.barrier()
             if self.cfg.threads > 0:
                 torch.set_num_threads(self.cfg.threads)
+            self.threads = torch.get_num_threads()
             set_deterministic(self.device, self.cfg.deterministic)
             state = self._load_state() if status == "unfinished" else None
             if self.progress:
@@ -243,6 +248,13 @@ class LifelongRun:
             matrix = state["recall_matrix"]
             stages = state["stages"]
             memory.load_state_dict(state["memory"])
+            recorded_threads = state.get("threads")
+            if isinstance(recorded_threads, int) and recorded_threads != self.threads:
+                log.warning("%s: trained so far on %d torch threads, continues on %d; float sums "
+                            "differ with the thread count, so its results will not equal an "
+                            "uninterrupted run's to the digit (OMP_NUM_THREADS=%d or --set threads=%d "
+                            "keeps them)", self.out, recorded_threads, self.threads,
+                            recorded_threads, recorded_threads)
             stage_start_state = state.get("stage_start_model")
             if stage_start_state is not None:
                 prepare_model_for_state(model, stage_start_state, prompt_cfg)
@@ -376,6 +388,8 @@ class LifelongRun:
                 # the information quantity behind each quota (None where InfoQ allocation is off)
                 "memory_infoq": dict(memory.infoqs) if self.strategy.uses_memory else {},
                 "base_model": cfg.base_model if from_base else None,
+                # the torch threads of the process that finished the stage (numbers depend on it)
+                "threads": self.threads,
             })
             for hook in hooks:
                 hook.stage(stage, row, one_percent)
@@ -414,6 +428,7 @@ class LifelongRun:
             "precision": self.precision,
             "plan": self.plan,
             "world_size": self.dist.world_size,
+            "threads": self.threads,
             "config": self.config_dict,
         }
         if self.dist.is_main:
@@ -550,6 +565,7 @@ class LifelongRun:
             "recall_matrix": matrix, "stages": stages, "memory": memory.state_dict(),
             "rng": {"torch": torch.get_rng_state(), "numpy": list(map(int, np.random.get_state()[1][:4]))},
             "config": self.config_dict,
+            "threads": self.threads,
         })
 
     def _save_model(self, model, path: Path, environments: list[str]) -> None:
