@@ -149,28 +149,39 @@ def test_resume_refuses_another_configuration(protocol, tmp_path, capsys):
     assert "train.lr" in err and "memory.tau" in err
 
 
-def test_a_run_records_its_threads_and_warns_when_it_resumes_on_another_count(protocol, tmp_path, monkeypatch,
-                                                                               capsys):
-    """Float sums split over torch threads: 1 and 2 threads give other numbers over a run, so a
-    run resumed on another count is valid but not the uninterrupted one; it says so."""
+def test_a_run_records_its_threads_and_platform_and_warns_when_it_resumes_on_others(protocol, tmp_path,
+                                                                                    monkeypatch, capsys):
+    """Float sums split over torch threads, and CPU kernels (AVX2, AVX512) round differently: a
+    run resumed on another thread count or machine is valid but not the uninterrupted one; it
+    says so, naming what changed."""
     from conftest import stop_run_after_saves
+
+    from lifelongpr.engine.devices import compute_platform
 
     two = _two_env_protocol(protocol, tmp_path)
     out = tmp_path / "run"
+    here = compute_platform(torch.device("cpu"))
+    assert here["torch"] == torch.__version__ and here["cpu_capability"] and here["cpu"]
     before = torch.get_num_threads()
     try:
         stop_run_after_saves(monkeypatch, 3)  # epochs 1 and 2 of the first stage, then its end
         assert main(_run_args(two, "ft", out, ["threads=1"])) == 128 + signal.SIGTERM
         monkeypatch.undo()
-        assert load_checkpoint(out / "checkpoint.pt")["threads"] == 1
+        state = load_checkpoint(out / "checkpoint.pt")
+        assert state["threads"] == 1 and state["platform"] == here
+        # as if the first stage had run on another machine
+        state["platform"] = {**here, "cpu_capability": "OTHER"}
+        save_checkpoint(out / "checkpoint.pt", state)
         capsys.readouterr()
         assert main(_run_args(two, "ft", out, ["threads=2"])) == 0
     finally:
         torch.set_num_threads(before)
     err = capsys.readouterr().err
     assert "trained so far on 1 torch threads, continues on 2" in err and "threads=1" in err
+    assert f"another platform (cpu_capability 'OTHER' -> {here['cpu_capability']!r})" in err
     results = json.loads((out / "results.json").read_text())
     assert [s["threads"] for s in results["stages"]] == [1, 2] and results["threads"] == 2
+    assert results["platform"] == here and results["stages"][1]["platform"] == here
 
 
 def test_a_finished_run_is_not_taken_for_a_run_on_changed_data(protocol, tmp_path, capsys):

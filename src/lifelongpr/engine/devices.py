@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import platform
 
 import torch
 
@@ -54,6 +55,30 @@ def set_deterministic(device: torch.device, enabled: bool) -> None:
     torch.use_deterministic_algorithms(enabled, warn_only=True)
     torch.backends.cudnn.benchmark = not enabled
     torch.backends.cudnn.deterministic = enabled
+
+
+def compute_platform(device: torch.device) -> dict:
+    """What a run's numbers depend on beyond its settings and seed (besides the thread count):
+    the torch version, the CPU kernels torch dispatches to (``AVX2``, ``AVX512``: three epochs of
+    plain training on AVX2 and on the default kernels end with weights 2e-5 apart, and training
+    amplifies it) with the CPU's name, and the GPU's name on CUDA."""
+    # plain str: torch.__version__ is a str subclass that a weights-only checkpoint load refuses
+    found = {"torch": str(torch.__version__),
+             "cpu_capability": str(torch.backends.cpu.get_cpu_capability()), "cpu": _cpu_name()}
+    if device.type == "cuda":
+        found["gpu"] = torch.cuda.get_device_name(device)
+    return found
+
+
+def _cpu_name() -> str:
+    try:
+        with open("/proc/cpuinfo") as handle:
+            for line in handle:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
 
 
 def loader_settings(device: torch.device, num_workers: int) -> dict:

@@ -24,7 +24,7 @@ from ..errors import CheckpointError, ConfigError, DataError
 from ..jsonfile import read_json_object
 from ..progress import progress_bar
 from .checkpoint import load_checkpoint, load_checkpoint_with_fallback, previous_path, save_checkpoint
-from .devices import resolve_device, resolve_precision, set_deterministic
+from .devices import compute_platform, resolve_device, resolve_precision, set_deterministic
 from .distributed import DistributedContext
 from ..lock import hold_run_directory, remove_stale_temporaries
 from .components import create_strategy
@@ -100,6 +100,7 @@ class LifelongRun:
         self.plan = training_plan(cfg, self.protocol.names, self.protocol.name, self.strategy)
         self._data_fingerprint: dict | None = None     # read once, when first needed
         self.threads = torch.get_num_threads()  # read again when the run starts (cfg.threads)
+        self.platform: dict = {}  # compute_platform, when the run starts
 
     # ------------------------------------------------------------------------------------------
 
@@ -180,6 +181,7 @@ class LifelongRun:
             if self.cfg.threads > 0:
                 torch.set_num_threads(self.cfg.threads)
             self.threads = torch.get_num_threads()
+            self.platform = compute_platform(self.device)
             set_deterministic(self.device, self.cfg.deterministic)
             state = self._load_state() if status == "unfinished" else None
             if self.progress:
@@ -199,6 +201,24 @@ class LifelongRun:
         if resume and status == "new":
             raise CheckpointError(f"{self.out}: --resume given but there is no checkpoint to resume")
         return status
+
+    def _warn_if_numerics_changed(self, state: dict) -> None:
+        """A run continued on another thread count or platform goes on, valid, but its float sums
+        are no longer those of the uninterrupted run: say so, naming what changed."""
+        recorded_threads = state.get("threads")
+        if isinstance(recorded_threads, int) and recorded_threads != self.threads:
+            log.warning("%s: trained so far on %d torch threads, continues on %d; float sums "
+                        "differ with the thread count, so its results will not equal an "
+                        "uninterrupted run's to the digit (OMP_NUM_THREADS=%d or --set threads=%d "
+                        "keeps them)", self.out, recorded_threads, self.threads,
+                        recorded_threads, recorded_threads)
+        recorded = state.get("platform")
+        if isinstance(recorded, dict) and recorded != self.platform:
+            changed = ", ".join(f"{key} {recorded.get(key)!r} -> {self.platform.get(key)!r}"
+                                for key in sorted(set(recorded) | set(self.platform))
+                                if recorded.get(key) != self.platform.get(key))
+            log.warning("%s: trained so far on another platform (%s); its results will not equal "
+                        "an uninterrupted run's to the digit", self.out, changed)
 
     def _finished_results(self) -> dict:
         return load_results(self.out / RESULTS_FILE)
@@ -248,13 +268,7 @@ class LifelongRun:
             matrix = state["recall_matrix"]
             stages = state["stages"]
             memory.load_state_dict(state["memory"])
-            recorded_threads = state.get("threads")
-            if isinstance(recorded_threads, int) and recorded_threads != self.threads:
-                log.warning("%s: trained so far on %d torch threads, continues on %d; float sums "
-                            "differ with the thread count, so its results will not equal an "
-                            "uninterrupted run's to the digit (OMP_NUM_THREADS=%d or --set threads=%d "
-                            "keeps them)", self.out, recorded_threads, self.threads,
-                            recorded_threads, recorded_threads)
+            self._warn_if_numerics_changed(state)
             stage_start_state = state.get("stage_start_model")
             if stage_start_state is not None:
                 prepare_model_for_state(model, stage_start_state, prompt_cfg)
@@ -388,8 +402,10 @@ class LifelongRun:
                 # the information quantity behind each quota (None where InfoQ allocation is off)
                 "memory_infoq": dict(memory.infoqs) if self.strategy.uses_memory else {},
                 "base_model": cfg.base_model if from_base else None,
-                # the torch threads of the process that finished the stage (numbers depend on it)
+                # the torch threads and platform of the process that finished the stage (the
+                # numbers depend on both)
                 "threads": self.threads,
+                "platform": self.platform,
             })
             for hook in hooks:
                 hook.stage(stage, row, one_percent)
@@ -429,6 +445,7 @@ class LifelongRun:
             "plan": self.plan,
             "world_size": self.dist.world_size,
             "threads": self.threads,
+            "platform": self.platform,
             "config": self.config_dict,
         }
         if self.dist.is_main:
@@ -566,6 +583,7 @@ class LifelongRun:
             "rng": {"torch": torch.get_rng_state(), "numpy": list(map(int, np.random.get_state()[1][:4]))},
             "config": self.config_dict,
             "threads": self.threads,
+            "platform": self.platform,
         })
 
     def _save_model(self, model, path: Path, environments: list[str]) -> None:
