@@ -204,3 +204,24 @@ def test_one_seed_per_method_says_so(tmp_path):
     text = paired_table(load_runs([root]))
     assert "one seed per method (seed 0)" in text and "no paired tests" in text
     assert "[" not in text
+
+
+def test_pairs_whose_plain_first_stages_differ_are_named(tmp_path):
+    """FT and InCloud of a seed start from one plain first stage; where their first-stage recall
+    differs (one trained on another machine), the pair says so. CCL trains its own first stage:
+    its pairs are never flagged."""
+    root = tmp_path / "runs"
+    for label, first in (("ft", {0: 90.0, 1: 90.0, 2: 90.0}), ("incloud", {0: 90.0, 1: 88.0, 2: 91.0}),
+                         ("ccl", {0: 70.0, 1: 71.0, 2: 72.0})):
+        for seed, value in first.items():
+            folder = _write_run(root / f"{label}_s{seed}", label, seed, 80.0 + seed)
+            data = json.loads((folder / "results.json").read_text())
+            data["recall_matrix"][0][0] = value
+            (folder / "results.json").write_text(json.dumps(data))
+    summ = summary(load_runs([root]))
+    assert _pair(summ, "incloud", "ft", "mR@1")["first_stage_differs"] == [1, 2]
+    assert _pair(summ, "ccl", "incloud", "F")["first_stage_differs"] == []
+    assert _pair(summ, "ccl", "ft", "mIR@1")["first_stage_differs"] == []
+    table = paired_table(load_runs([root]))
+    assert "should share their plain first stage" in table
+    assert "synth-seq1 / minkloc3d incloud − ft: seed(s) 1, 2" in table and "ccl −" not in table.split("should share")[1]

@@ -74,11 +74,31 @@ def summary_groups(runs: Iterable[Run], forgetting: str = "paper") -> list[dict]
     return out
 
 
+def _plain_first_stage(run: Run) -> bool:
+    """Whether the run's method trains its first stage plainly (the base model every such method
+    of a seed shares); False for a method with a first stage of its own (CCL) or unknown here."""
+    from ..strategies import strategy_class
+
+    name = run.data.get("method")
+    cls = strategy_class(name) if isinstance(name, str) else None
+    return bool(getattr(cls, "plain_first_stage", False))
+
+
+def _first_stage_differs(a: Mapping[int, Run], b: Mapping[int, Run], seeds: Iterable[int]) -> list[int]:
+    """The seeds whose two runs both train the plain first stage and yet reached another recall
+    after it (another machine, thread count or code trained one of them): a paired difference
+    there also holds the difference of their first stages."""
+    return [s for s in seeds if _plain_first_stage(a[s]) and _plain_first_stage(b[s])
+            and float(a[s].matrix.values[0, 0]) != float(b[s].matrix.values[0, 0])]
+
+
 def summary_paired(runs: Iterable[Run], forgetting: str = "paper") -> list[dict]:
     """Every two labels of one (protocol, backbone), compared over the seeds both ran, one entry
     per metric: ``{"protocol", "backbone", "a", "b", "metric", "n", "seeds", "mean_diff" (a - b),
-    "ci95", "p_value"}``. ``a`` is the label further down the table (the methods are listed
-    baselines first, so a positive mR@1 difference is ``a``'s gain)."""
+    "ci95", "p_value", "first_stage_differs"}``. ``a`` is the label further down the table (the
+    methods are listed baselines first, so a positive mR@1 difference is ``a``'s gain);
+    ``first_stage_differs`` lists the common seeds whose runs should share their plain first
+    stage and do not."""
     by_setting: dict[tuple[str, str], dict[str, list[Run]]] = {}
     for (protocol, backbone, method), members in group_runs(runs).items():
         by_setting.setdefault((protocol, backbone), {})[method] = members
@@ -87,14 +107,18 @@ def summary_paired(runs: Iterable[Run], forgetting: str = "paper") -> list[dict]
         names = list(labels)  # table order
         for i, b in enumerate(names):
             for a in names[i + 1:]:
-                runs_a = {r.seed: r.metrics(forgetting) for r in labels[a] if r.seed is not None}
-                runs_b = {r.seed: r.metrics(forgetting) for r in labels[b] if r.seed is not None}
-                common = sorted(set(runs_a) & set(runs_b))
+                by_seed_a = {r.seed: r for r in labels[a] if r.seed is not None}
+                by_seed_b = {r.seed: r for r in labels[b] if r.seed is not None}
+                common = sorted(set(by_seed_a) & set(by_seed_b))
+                metrics_a = {s: by_seed_a[s].metrics(forgetting) for s in common}
+                metrics_b = {s: by_seed_b[s].metrics(forgetting) for s in common}
+                differs = _first_stage_differs(by_seed_a, by_seed_b, common)
                 for key in METRIC_KEYS:
-                    diff = paired_difference([runs_a[s][key] for s in common],
-                                             [runs_b[s][key] for s in common])
+                    diff = paired_difference([metrics_a[s][key] for s in common],
+                                             [metrics_b[s][key] for s in common])
                     out.append({"protocol": protocol, "backbone": backbone, "a": a, "b": b,
-                                "metric": key, "seeds": common, **diff})
+                                "metric": key, "seeds": common, **diff,
+                                "first_stage_differs": differs})
     return out
 
 
@@ -160,6 +184,7 @@ def paired_table(runs: Iterable[Run], forgetting: str = "paper") -> str:
     parts = []
     header = ["protocol", "backbone", "a − b", "n", "mIR@1", "mR@1", "F"]
     rows = []
+    apart = []  # pairs some of whose seeds did not share their plain first stage
     for protocol, backbone in dict.fromkeys((g["protocol"], g["backbone"]) for g in groups):
         members = [g for g in groups if (g["protocol"], g["backbone"]) == (protocol, backbone)]
         if len(members) < 2:
@@ -176,11 +201,19 @@ def paired_table(runs: Iterable[Run], forgetting: str = "paper") -> str:
             first = entries[i]
             rows.append([protocol, backbone, f"{first['a']} − {first['b']}", str(first["n"])]
                         + [_paired_cell(by_metric[k]) for k in ("mIR@1", "mR@1", "F")])
+            if first["first_stage_differs"]:
+                seeds = ", ".join(map(str, first["first_stage_differs"]))
+                apart.append(f"{protocol} / {backbone} {first['a']} − {first['b']}: seed(s) {seeds}")
     if rows:
         lines = [f"Paired differences a − b over the seeds both ran: mean [{CONFIDENCE:.0%} Student-t "
                  "interval], two-sided paired t-test p; * the interval excludes 0.", "",
                  "| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
         lines += ["| " + " | ".join(r) + " |" for r in rows]
+        if apart:
+            lines += ["", "Pairs whose runs should share their plain first stage and reached "
+                      "another recall after it (another machine, thread count or code trained one "
+                      "of them), so their difference holds that of the first stages too: "
+                      + "; ".join(apart) + "."]
         parts.insert(0, "\n".join(lines))
     return "\n\n".join(parts) + ("\n" if parts else "")
 
