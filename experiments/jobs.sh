@@ -12,7 +12,11 @@
 #   finish_jobs                 before its report: waits for every job; if one failed, the batch
 #                               stops there with status 1 (the others finish first, so that
 #                               nothing they wrote is cut off; rerunning resumes them all).
-# With JOBS=1 a failed run stops the batch at once, as `set -e` does.
+# With JOBS=1 a failed run stops the batch at once, as `set -e` does. A base is shared when its
+# file exists as the slot opens: keep JOBS at most the number of seeds, or the runs that would
+# load a base still in training train their own (the same model on the same machine and thread
+# count, at the cost of its training). Stopping the batch (SIGINT, SIGTERM, SIGHUP) stops its
+# runs too: each finishes the checkpoint it is writing, and a rerun resumes them.
 jobs_limit=${JOBS:-1}
 if ! [[ $jobs_limit =~ ^[1-9][0-9]*$ ]]; then
   echo "JOBS=$jobs_limit: expected a positive integer (the number of runs at once)" >&2
@@ -29,6 +33,17 @@ if [ -z "$jobs_threads" ] && [ "$jobs_limit" -gt 1 ]; then
 fi
 jobs_failed=0
 jobs_pids=()
+
+# background runs ignore SIGINT (a non-interactive shell starts them so): pass a stop on as SIGTERM
+_stop_jobs() {
+  trap - INT TERM HUP
+  if [ "${#jobs_pids[@]}" -gt 0 ]; then
+    kill -TERM "${jobs_pids[@]}" 2>/dev/null || true
+    wait "${jobs_pids[@]}" 2>/dev/null || true
+  fi
+  exit 143
+}
+trap _stop_jobs INT TERM HUP
 
 # collects the status of every job that has ended (without waiting for a running one); a failure
 # stops new starts

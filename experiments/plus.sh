@@ -4,7 +4,8 @@
 # head-to-head batch's plain first stage of its seed (ft-seedS/stage_0.pt, as lifelongpr there, or
 # a sibling's where FT's is gone: experiments/base_model.sh),
 # so the runs differ only from the second environment on and pair with the head-to-head's
-# lifelongpr-seedS in one report. Resumable run by run.
+# lifelongpr-seedS in one report; where none of those is on this machine, the later rows load the
+# first row's (the same plain first stage, trained once). Resumable run by run.
 #   bash experiments/plus.sh [OUT] [SEEDS] [PROTOCOLS] [ROWS]   (JOBS=N: N runs at once, jobs.sh)
 set -euo pipefail
 . "$(dirname "$0")/base_model.sh"

@@ -90,7 +90,7 @@ def test_every_batch_script_parses():
 # a real run writes it when its first stage ends. RUN_HOLD names an --out whose run
 # waits for the --out named by RUN_AWAIT to start (so a batch that ran one run at a time would stop
 # there, not pass), or with RUN_AWAIT_GONE for that run's process to have ended and been collected;
-# RUN_FAIL names an --out whose run fails at once.
+# RUN_FAIL names an --out whose run fails (at once, or once RUN_FAIL_AFTER's run has started).
 FAKE_LIFELONGPR = r"""#!/usr/bin/env bash
 set -eu
 log=$FAKE_DIR/calls.log
@@ -116,8 +116,15 @@ if [ "$out" = "${RUN_HOLD:-}" ] && [ -n "${RUN_AWAIT_GONE:-}" ]; then
   for _ in $(seq 600); do gone "$RUN_AWAIT_GONE" && break; sleep 0.1; done
   gone "$RUN_AWAIT_GONE" || { bump -1; exit 7; }
 fi
+if [ "$out" = "${RUN_FAIL:-}" ]; then
+  # with RUN_FAIL_AFTER, it fails once that run has started (so that both were started)
+  if [ -n "${RUN_FAIL_AFTER:-}" ]; then
+    for _ in $(seq 600); do [ -e "$RUN_FAIL_AFTER/started" ] && break; sleep 0.1; done
+  fi
+  bump -1
+  exit 3
+fi
 bump -1
-[ "$out" != "${RUN_FAIL:-}" ] || exit 3
 echo "end $out" >> "$log"
 """
 
@@ -127,9 +134,12 @@ def _batch(tmp_path: Path, script: str, args: list[str], **env: str) -> tuple[su
     fake.mkdir(exist_ok=True)
     (fake / "lifelongpr").write_text(FAKE_LIFELONGPR)
     (fake / "lifelongpr").chmod(0o755)
+    # the caller's own thread and job settings stay out: each test sets what it checks
+    inherited = {k: v for k, v in os.environ.items()
+                 if k not in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "JOBS", "THREADS")}
     done = subprocess.run(["bash", str(SCRIPT.parent / script), *args], cwd=tmp_path, capture_output=True,
                           text=True, timeout=300,
-                          env={**os.environ, "PATH": f"{fake}{os.pathsep}{os.environ['PATH']}",
+                          env={**inherited, "PATH": f"{fake}{os.pathsep}{os.environ['PATH']}",
                                "FAKE_DIR": str(fake), **env})
     calls = (fake / "calls.log").read_text().splitlines() if (fake / "calls.log").exists() else []
     return done, calls
@@ -160,8 +170,8 @@ def test_a_failed_job_stops_new_starts_and_the_batch_but_not_the_runs_going(tmp_
     out = tmp_path / "tau"
     # seed 0's run fails while seed 1's goes on (until the failed process is gone)
     done, calls = _batch(tmp_path, "tau_sweep.sh", [str(out), "0 1"], JOBS="2",
-                         RUN_FAIL=str(out / "tau-0.5-seed0"), RUN_HOLD=str(out / "tau-0.5-seed1"),
-                         RUN_AWAIT_GONE=str(out / "tau-0.5-seed0"))
+                         RUN_FAIL=str(out / "tau-0.5-seed0"), RUN_FAIL_AFTER=str(out / "tau-0.5-seed1"),
+                         RUN_HOLD=str(out / "tau-0.5-seed1"), RUN_AWAIT_GONE=str(out / "tau-0.5-seed0"))
     assert done.returncode == 1
     assert "failed" in done.stderr
     started = [c.split()[1] for c in calls if c.startswith("run ")]
@@ -228,3 +238,40 @@ def test_an_unknown_plus_row_stops_the_batch_before_any_run(tmp_path):
     done, calls = _batch(tmp_path, "plus.sh", [str(tmp_path / "plus"), "0", "synth-seq2", "plus nonsense"])
     assert done.returncode == 2 and "unknown row nonsense" in done.stderr
     assert not [c for c in calls if c.startswith("run ")]
+
+
+def test_stopping_the_batch_stops_its_runs(tmp_path):
+    import signal
+    import time
+
+    fake = tmp_path / "fake"
+    fake.mkdir()
+    (fake / "lifelongpr").write_text(FAKE_LIFELONGPR)
+    (fake / "lifelongpr").chmod(0o755)
+    out = tmp_path / "tau"
+    held = out / "tau-0.5-seed0"
+    inherited = {k: v for k, v in os.environ.items() if k not in ("JOBS", "THREADS")}
+    # the run waits for a file that never comes (up to a minute): only a signal ends it sooner
+    batch = subprocess.Popen(["bash", str(SCRIPT.parent / "tau_sweep.sh"), str(out), "0"], cwd=tmp_path,
+                             env={**inherited, "PATH": f"{fake}{os.pathsep}{os.environ['PATH']}",
+                                  "FAKE_DIR": str(fake), "JOBS": "2", "RUN_HOLD": str(held),
+                                  "RUN_AWAIT": str(tmp_path / "never")},
+                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        for _ in range(600):
+            if (held / "started").exists():
+                break
+            time.sleep(0.1)
+        assert (held / "started").exists()
+        pid = int((held / "pid").read_text())
+        batch.send_signal(signal.SIGTERM)
+        assert batch.wait(timeout=30) == 143
+        try:
+            os.kill(pid, 0)
+            alive = True
+        except ProcessLookupError:
+            alive = False
+        assert not alive  # the run was stopped with the batch, not left behind
+    finally:
+        if batch.poll() is None:
+            batch.kill()
