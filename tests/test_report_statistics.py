@@ -211,15 +211,19 @@ def test_pairs_whose_plain_first_stages_differ_are_named(tmp_path):
     differs (one trained on another machine), the pair says so. CCL trains its own first stage:
     its pairs are never flagged."""
     root = tmp_path / "runs"
-    for label, first in (("ft", {0: 90.0, 1: 90.0, 2: 90.0}), ("incloud", {0: 90.0, 1: 88.0, 2: 91.0}),
-                         ("ccl", {0: 70.0, 1: 71.0, 2: 72.0})):
+    for label, first, lr in (("ft", {0: 90.0, 1: 90.0, 2: 90.0}, 1e-3), ("incloud", {0: 90.0, 1: 88.0, 2: 91.0}, 1e-3),
+                             ("ccl", {0: 70.0, 1: 71.0, 2: 72.0}, 1e-3),
+                             # another first-stage rate: a sweep, not meant to share the stage
+                             ("joint", {0: 80.0, 1: 81.0, 2: 82.0}, 3e-3)):
         for seed, value in first.items():
             folder = _write_run(root / f"{label}_s{seed}", label, seed, 80.0 + seed)
             data = json.loads((folder / "results.json").read_text())
             data["recall_matrix"][0][0] = value
+            data["config"] = {"seed": seed, "train": {"lr": lr}, "model": {"backbone": "minkloc3d"}}
             (folder / "results.json").write_text(json.dumps(data))
     summ = summary(load_runs([root]))
     assert _pair(summ, "incloud", "ft", "mR@1")["first_stage_differs"] == [1, 2]
+    assert _pair(summ, "ft", "joint", "mR@1")["first_stage_differs"] == []
     assert _pair(summ, "ccl", "incloud", "F")["first_stage_differs"] == []
     assert _pair(summ, "ccl", "ft", "mIR@1")["first_stage_differs"] == []
     table = paired_table(load_runs([root]))

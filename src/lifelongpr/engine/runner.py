@@ -403,9 +403,10 @@ class LifelongRun:
                 "memory_infoq": dict(memory.infoqs) if self.strategy.uses_memory else {},
                 "base_model": cfg.base_model if from_base else None,
                 # the torch threads and platform of the process that finished the stage (the
-                # numbers depend on both)
-                "threads": self.threads,
-                "platform": self.platform,
+                # numbers depend on both); a first stage loaded from a base model was trained by
+                # another process, whose are not recorded in the model file
+                "threads": None if from_base else self.threads,
+                "platform": None if from_base else self.platform,
             })
             for hook in hooks:
                 hook.stage(stage, row, one_percent)

@@ -77,11 +77,24 @@ def summary_groups(runs: Iterable[Run], forgetting: str = "paper") -> list[dict]
 def _plain_first_stage(run: Run) -> bool:
     """Whether the run's method trains its first stage plainly (the base model every such method
     of a seed shares); False for a method with a first stage of its own (CCL) or unknown here."""
+    from ..errors import LifelongPRError
     from ..strategies import strategy_class
 
     name = run.data.get("method")
-    cls = strategy_class(name) if isinstance(name, str) else None
+    try:
+        cls = strategy_class(name) if isinstance(name, str) else None
+    except LifelongPRError:  # a plugin method that does not load here: not known to be plain
+        return False
     return bool(getattr(cls, "plain_first_stage", False))
+
+
+def _same_first_stage_settings(a: Run, b: Run) -> bool:
+    """Both runs recorded the same training and model settings (what their plain first stage
+    trains with); runs that differ there (a learning-rate sweep) are not meant to share it."""
+    config_a, config_b = a.data.get("config"), b.data.get("config")
+    if not isinstance(config_a, Mapping) or not isinstance(config_b, Mapping):
+        return False
+    return all(config_a.get(key) == config_b.get(key) for key in ("train", "model", "seed"))
 
 
 def _first_stage_differs(a: Mapping[int, Run], b: Mapping[int, Run], seeds: Iterable[int]) -> list[int]:
@@ -89,6 +102,7 @@ def _first_stage_differs(a: Mapping[int, Run], b: Mapping[int, Run], seeds: Iter
     after it (another machine, thread count or code trained one of them): a paired difference
     there also holds the difference of their first stages."""
     return [s for s in seeds if _plain_first_stage(a[s]) and _plain_first_stage(b[s])
+            and _same_first_stage_settings(a[s], b[s])
             and float(a[s].matrix.values[0, 0]) != float(b[s].matrix.values[0, 0])]
 
 
