@@ -43,20 +43,20 @@ for row in a-random-random b-random-greedy c-greedy-random d-greedy-greedy e-gre
            strategy-one-stage strategy-prompt-only diversity-spatial; do
   for seed in $seeds; do
     wait_for_slot
-    mapfile -t bases < <(plain_bases "$h2h/synth-seq2" "$seed"; other_bases "$h2h" synth-seq2 "$seed")
-    bases+=("$out/a-random-random-seed$seed/stage_0.pt")
-    if [ "$row" = f-full ]; then
-      shared_base "$h2h/synth-seq2/lifelongpr-seed$seed" "${bases[@]}"
-      start_job lifelongpr run --protocol data/synth-seq2/protocol.yaml --method lifelongpr --backbone minkloc3d \
-        --config configs/experiments/small.yaml --seed "$seed" --quiet \
-        --out "$h2h/synth-seq2/lifelongpr-seed$seed" "${shared[@]}"
-      continue
+    if [ "$row" = f-full ]; then run="$h2h/synth-seq2/lifelongpr-seed$seed"; else run="$out/$row-seed$seed"; fi
+    bases=()
+    if needs_base "$run"; then
+      mapfile -t bases < <(plain_bases "$h2h/synth-seq2" "$seed"; other_bases "$h2h" synth-seq2 "$seed")
+      bases+=("$out/a-random-random-seed$seed/stage_0.pt")
     fi
-    sets=(--set "name=$row")
-    for s in $(settings "$row"); do sets+=(--set "$s"); done
-    shared_base "$out/$row-seed$seed" "${bases[@]}"
+    shared_base "$run" "${bases[@]}"
+    sets=()
+    if [ "$row" != f-full ]; then
+      sets=(--set "name=$row")
+      for s in $(settings "$row"); do sets+=(--set "$s"); done
+    fi
     start_job lifelongpr run --protocol data/synth-seq2/protocol.yaml --method lifelongpr --backbone minkloc3d \
-      --config configs/experiments/small.yaml --seed "$seed" --quiet --out "$out/$row-seed$seed" \
+      --config configs/experiments/small.yaml --seed "$seed" --quiet --out "$run" \
       "${sets[@]}" "${shared[@]}"
   done
 done

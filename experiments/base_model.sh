@@ -20,6 +20,13 @@ shared_base() {
     if [ -f "$base" ]; then shared=(--set "base_model=$base"); return 0; fi
   done
 }
+# True when RUN_DIR has not started (no config.json): only then is its base chosen, so that a batch
+# looks for candidates (other_bases loads each file it offers) for the runs still to start, not
+# for every finished or resumed run it passes.
+#   needs_base RUN_DIR
+needs_base() {
+  [ ! -f "$1/config.json" ]
+}
 # The stage_0.pt of the head-to-head runs of one seed whose first stage is plain training, FT's
 # first (it trains the base the others load).
 #   plain_bases DIR SEED   prints the candidate paths, one a line

@@ -24,12 +24,17 @@ for protocol in $protocols; do
   for method in $methods; do
     for seed in $seeds; do
       wait_for_slot
-      mapfile -t bases < <(plain_bases "$out/$protocol" "$seed"; other_bases "$out" "$protocol" "$seed")
+      run="$out/$protocol/$method-seed$seed"
       shared=()
-      case $method in incloud|joint|lifelongpr) shared_base "$out/$protocol/$method-seed$seed" "${bases[@]}" ;; esac
+      case $method in
+        incloud|joint|lifelongpr)
+          bases=()
+          needs_base "$run" && mapfile -t bases < <(plain_bases "$out/$protocol" "$seed"; other_bases "$out" "$protocol" "$seed")
+          shared_base "$run" "${bases[@]}" ;;
+      esac
       start_job lifelongpr run --protocol "data/$protocol/protocol.yaml" --method "$method" --backbone minkloc3d \
         --config configs/experiments/small.yaml --seed "$seed" --quiet \
-        --out "$out/$protocol/$method-seed$seed" "${shared[@]}"
+        --out "$run" "${shared[@]}"
     done
   done
 done

@@ -42,8 +42,11 @@ for protocol in $protocols; do
       sets=(--set "name=$row")
       for s in $(settings "$row"); do sets+=(--set "$s"); done
       wait_for_slot
-      mapfile -t bases < <(plain_bases "$h2h/$protocol" "$seed"; other_bases "$h2h" "$protocol" "$seed")
-      bases+=("$out/$protocol/$first_row-seed$seed/stage_0.pt")
+      bases=()
+      if needs_base "$out/$protocol/$row-seed$seed"; then
+        mapfile -t bases < <(plain_bases "$h2h/$protocol" "$seed"; other_bases "$h2h" "$protocol" "$seed")
+        bases+=("$out/$protocol/$first_row-seed$seed/stage_0.pt")
+      fi
       shared_base "$out/$protocol/$row-seed$seed" "${bases[@]}"
       start_job lifelongpr run --protocol "data/$protocol/protocol.yaml" --method lifelongpr-plus --backbone minkloc3d \
         --config configs/experiments/small.yaml --seed "$seed" --quiet \

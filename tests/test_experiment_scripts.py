@@ -275,3 +275,29 @@ def test_stopping_the_batch_stops_its_runs(tmp_path):
     finally:
         if batch.poll() is None:
             batch.kill()
+
+
+def test_base_candidates_are_looked_for_only_for_runs_that_start_and_load_one(tmp_path):
+    # other_bases loads each candidate file with torch (seconds each): a batch passing finished or
+    # resumed runs, or runs that train their own first stage (FT), must not pay for it
+    out = tmp_path / "h2h"
+    for seed in (0, 1):
+        base = out / "synth-seq2" / f"ft-seed{seed}" / "stage_0.pt"
+        base.parent.mkdir(parents=True)
+        base.write_bytes(b"x")
+    started = out / "synth-seq1" / "incloud-seed0"
+    started.mkdir(parents=True)
+    (started / "config.json").write_text(json.dumps({"config": {"base_model": None}}))
+    bindir = tmp_path / "bin"
+    bindir.mkdir()
+    loads = tmp_path / "loads.log"
+    # logs the file each torch check is asked about, then runs it for real
+    (bindir / "python").write_text(
+        f'#!/bin/sh\ncase "$2" in *torch.load*) echo "$3" >> "{loads}" ;; esac\nexec "{sys.executable}" "$@"\n')
+    (bindir / "python").chmod(0o755)
+    done, calls = _batch(tmp_path, "head_to_head.sh", [str(out), "0 1", "synth-seq1", "ft incloud"],
+                         PATH=f"{bindir}{os.pathsep}{tmp_path / 'fake'}{os.pathsep}{os.environ['PATH']}")
+    assert done.returncode == 0, done.stderr
+    assert len([c for c in calls if c.startswith("run ")]) == 4
+    # only the new InCloud run (seed 1) looked at the other sequence's base of its seed
+    assert loads.read_text().split() == [str(out / "synth-seq2" / "ft-seed1" / "stage_0.pt")]
