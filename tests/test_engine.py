@@ -184,6 +184,40 @@ def test_a_run_records_its_threads_and_platform_and_warns_when_it_resumes_on_oth
     assert results["platform"] == here and results["stages"][1]["platform"] == here
 
 
+def test_a_base_model_carries_the_threads_and_platform_that_trained_it(protocol, tmp_path, capsys):
+    """A run whose first stage is a base model records the base's threads and platform for stage
+    0 (the process that trained it, not this one), and warns when they are not its own."""
+    from lifelongpr.engine.devices import compute_platform
+
+    two = _two_env_protocol(protocol, tmp_path)
+    here = compute_platform(torch.device("cpu"))
+    before = torch.get_num_threads()
+    try:
+        assert main(_run_args(two, "ft", tmp_path / "ft", ["threads=1"])) == 0
+        base = tmp_path / "ft" / "stage_0.pt"
+        state = load_checkpoint(base)
+        assert state["threads"] == 1 and state["platform"] == here
+        capsys.readouterr()
+        assert main(_run_args(two, "incloud", tmp_path / "same", ["threads=1", f"base_model={base}"])) == 0
+        assert "base model" not in capsys.readouterr().err  # nothing to say: trained as it runs
+        # as if the base had been trained on another machine
+        state["platform"] = {**here, "cpu_capability": "OTHER"}
+        moved = tmp_path / "elsewhere.pt"
+        save_checkpoint(moved, state)
+        assert main(_run_args(two, "incloud", tmp_path / "moved", ["threads=2", f"base_model={moved}"])) == 0
+    finally:
+        torch.set_num_threads(before)
+    err = capsys.readouterr().err
+    assert f"its base model {moved} was trained on 1 torch threads, continues on 2" in err
+    assert f"another platform (cpu_capability 'OTHER' -> {here['cpu_capability']!r})" in err
+    assert "a run that trains its first stage here" in err
+    same = json.loads((tmp_path / "same" / "results.json").read_text())["stages"]
+    assert same[0]["threads"] == 1 and same[0]["platform"] == here
+    stages = json.loads((tmp_path / "moved" / "results.json").read_text())["stages"]
+    assert stages[0]["threads"] == 1 and stages[0]["platform"]["cpu_capability"] == "OTHER"
+    assert stages[1]["threads"] == 2 and stages[1]["platform"] == here
+
+
 def test_a_finished_run_is_not_taken_for_a_run_on_changed_data(protocol, tmp_path, capsys):
     """A finished run is skipped only while its environments' pickles are those it used: data
     regenerated since (another generator format, other thresholds) is refused by name."""

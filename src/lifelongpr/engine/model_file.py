@@ -21,16 +21,19 @@ from .checkpoint import load_checkpoint, save_checkpoint
 
 def save_model_file(path: Path, model, *, prompt_cfg: dict | None, environments: list[str],
                     protocol: str, method: str | None, config: dict,
-                    data: dict[str, str | None] | None = None) -> None:
+                    data: dict[str, str | None] | None = None, threads: int | None = None,
+                    platform: dict | None = None) -> None:
     """Write ``model`` (a ``PromptedModel``) as a model file at ``path``; ``data``: the digest of
-    each environment's data it was trained on."""
+    each environment's data it was trained on; ``threads`` and ``platform``: those of the process
+    that finished its training (its float sums depend on both), so that a run loading it as its
+    base model can record them."""
     from ..models.registry import model_spec
 
     save_checkpoint(path, {
         "kind": "model", "model": model_spec(model.backbone), "state": model.state_dict(),
         "prompt": prompt_cfg if model.prompt is not None else None,
         "environments": environments, "data": data, "protocol": protocol, "method": method,
-        "config": config,
+        "config": config, "threads": threads, "platform": platform,
     })
 
 

@@ -101,6 +101,7 @@ class LifelongRun:
         self._data_fingerprint: dict | None = None     # read once, when first needed
         self.threads = torch.get_num_threads()  # read again when the run starts (cfg.threads)
         self.platform: dict = {}  # compute_platform, when the run starts
+        self._base_numerics: dict = {}  # the threads and platform of the base model, once loaded
 
     # ------------------------------------------------------------------------------------------
 
@@ -202,23 +203,26 @@ class LifelongRun:
             raise CheckpointError(f"{self.out}: --resume given but there is no checkpoint to resume")
         return status
 
-    def _warn_if_numerics_changed(self, state: dict) -> None:
-        """A run continued on another thread count or platform goes on, valid, but its float sums
-        are no longer those of the uninterrupted run: say so, naming what changed."""
+    def _warn_if_numerics_changed(self, state: dict, trained: str = "trained so far",
+                                  same_as: str = "an uninterrupted run's") -> None:
+        """A run continued on another thread count or platform (or one whose first stage, a base
+        model, was trained on others) goes on, valid, but its float sums are no longer those of a
+        run trained here throughout: say so, naming what changed. ``trained`` names what the
+        recorded ``threads`` and ``platform`` of ``state`` trained, ``same_as`` the run it will
+        not equal."""
         recorded_threads = state.get("threads")
         if isinstance(recorded_threads, int) and recorded_threads != self.threads:
-            log.warning("%s: trained so far on %d torch threads, continues on %d; float sums "
-                        "differ with the thread count, so its results will not equal an "
-                        "uninterrupted run's to the digit (OMP_NUM_THREADS=%d or --set threads=%d "
-                        "keeps them)", self.out, recorded_threads, self.threads,
-                        recorded_threads, recorded_threads)
+            log.warning("%s: %s on %d torch threads, continues on %d; float sums differ with the "
+                        "thread count, so its results will not equal %s to the digit "
+                        "(OMP_NUM_THREADS=%d or --set threads=%d keeps them)", self.out, trained,
+                        recorded_threads, self.threads, same_as, recorded_threads, recorded_threads)
         recorded = state.get("platform")
         if isinstance(recorded, dict) and recorded != self.platform:
             changed = ", ".join(f"{key} {recorded.get(key)!r} -> {self.platform.get(key)!r}"
                                 for key in sorted(set(recorded) | set(self.platform))
                                 if recorded.get(key) != self.platform.get(key))
-            log.warning("%s: trained so far on another platform (%s); its results will not equal "
-                        "an uninterrupted run's to the digit", self.out, changed)
+            log.warning("%s: %s on another platform (%s); its results will not equal %s to the "
+                        "digit", self.out, trained, changed, same_as)
 
     def _finished_results(self) -> dict:
         return load_results(self.out / RESULTS_FILE)
@@ -258,6 +262,10 @@ class LifelongRun:
         # (a run resumed past its first stage no longer needs the base model's file)
         base_state = (self._load_base_model(model)
                       if cfg.base_model and (state is None or int(state["stage"]) == 0) else None)
+        base_numerics = self._base_numerics if base_state is not None else {}
+        if base_state is not None and state is None:  # (a resumed run said so when it began)
+            self._warn_if_numerics_changed(base_numerics, trained=f"its base model {cfg.base_model} was trained",
+                                           same_as="a run that trains its first stage here")
         matrix: list[list[float | None]] = [[None] * T for _ in range(T)]
         stages: list[dict] = []
         stage, phase_index, phase_state = 0, 0, None
@@ -403,10 +411,10 @@ class LifelongRun:
                 "memory_infoq": dict(memory.infoqs) if self.strategy.uses_memory else {},
                 "base_model": cfg.base_model if from_base else None,
                 # the torch threads and platform of the process that finished the stage (the
-                # numbers depend on both); a first stage loaded from a base model was trained by
-                # another process, whose are not recorded in the model file
-                "threads": None if from_base else self.threads,
-                "platform": None if from_base else self.platform,
+                # numbers depend on both); a first stage loaded from a base model has those its
+                # model file records (None for a file written before they were recorded)
+                "threads": base_numerics.get("threads") if from_base else self.threads,
+                "platform": base_numerics.get("platform") if from_base else self.platform,
             })
             for hook in hooks:
                 hook.stage(stage, row, one_percent)
@@ -478,6 +486,8 @@ class LifelongRun:
             raise ConfigError(f"base_model: {method} trains its first stage with its own objective, "
                               f"so a shared base model would replace it; train {method}'s first stage")
         state = load_checkpoint(path)
+        # what trained it, for the run's stage 0 (absent from files written before it was recorded)
+        self._base_numerics = {key: state.get(key) for key in ("threads", "platform")}
         if state.get("kind") != "model":
             raise CheckpointError(f"{path}: base_model must be a model file (a run's stage_0.pt), "
                                   f"not a run checkpoint")
@@ -593,4 +603,5 @@ class LifelongRun:
         fingerprint = self.data_fingerprint()
         save_model_file(path, model, prompt_cfg=self._prompt_cfg(), environments=environments,
                         protocol=self.protocol.name, method=self.cfg.method.get("name"),
-                        config=self.config_dict, data={n: fingerprint.get(n) for n in environments})
+                        config=self.config_dict, data={n: fingerprint.get(n) for n in environments},
+                        threads=self.threads, platform=self.platform)
