@@ -160,6 +160,9 @@ def test_torchrun_two_processes_on_tiny_data(ddp_run):
     # only rank 0 writes: one metrics line per epoch (2 stages x 3 epochs), one summary printed
     assert len((out / "metrics.jsonl").read_text().splitlines()) == 6
     assert done.stdout.count('"world_size": 2') == 1
+    # rank 1 runs the same code on the same data: its warnings would repeat rank 0's
+    assert done.stderr.count("training tuples have no negatives") == 2  # oxford's, dcc's
+    assert "[rank 1]" not in done.stderr
     assert (out / "model.pt").is_file() and (out / "stage_0.pt").is_file()
 
 

@@ -62,3 +62,22 @@ def test_library_modules_do_not_print():
             if re.search(r"(?<![\w.])print\(|tqdm\.write\(", line) and relative != "logs.py":
                 offenders.append(f"{relative}:{number}")
     assert offenders == []
+
+
+def test_under_torchrun_ranks_other_than_0_log_their_errors_only(monkeypatch, capsys):
+    from lifelongpr.logs import configure_logging
+
+    logger = logging.getLogger("lifelongpr.engine.runner")
+    try:
+        monkeypatch.setenv("RANK", "1")
+        configure_logging(0)
+        logger.warning("no negatives in oxford")
+        logger.error("rank's own failure")
+        assert capsys.readouterr().err.splitlines() == ["[rank 1] rank's own failure"]
+        monkeypatch.setenv("RANK", "0")
+        configure_logging(0)
+        logger.warning("no negatives in oxford")
+        assert capsys.readouterr().err.splitlines() == ["no negatives in oxford"]
+    finally:
+        monkeypatch.delenv("RANK")
+        configure_logging(0)

@@ -10,6 +10,7 @@ console script calls :func:`configure_logging`: messages go to standard error th
 from __future__ import annotations
 
 import logging
+import os
 import sys
 
 from tqdm import tqdm
@@ -35,16 +36,27 @@ def level_for(verbosity: int) -> int:
     return logging.INFO if verbosity == 0 else logging.DEBUG
 
 
+def launch_rank() -> int:
+    """This process's rank in a ``torchrun`` launch (its ``RANK``), 0 when launched alone."""
+    try:
+        return int(os.environ.get("RANK", "0"))
+    except ValueError:
+        return 0  # a malformed RANK is the distributed setup's to refuse, with its own message
+
+
 def configure_logging(verbosity: int = 0) -> logging.Logger:
     """Set the ``lifelongpr`` logger's level from ``verbosity`` and give it one stderr handler
-    (replacing the one an earlier call attached)."""
+    (replacing the one an earlier call attached). Under ``torchrun`` the ranks other than 0 log
+    errors only, marked with their rank: every rank runs the same code on the same data, so its
+    progress and warnings would repeat rank 0's once per process, while an error is its own."""
     logger = logging.getLogger(ROOT)
     for handler in list(logger.handlers):
         if isinstance(handler, TqdmHandler):
             logger.removeHandler(handler)
+    rank = launch_rank()
     handler = TqdmHandler()
-    handler.setFormatter(logging.Formatter("%(message)s" if verbosity <= 0
-                                           else "%(levelname)s %(name)s: %(message)s"))
+    layout = "%(message)s" if verbosity <= 0 else "%(levelname)s %(name)s: %(message)s"
+    handler.setFormatter(logging.Formatter(layout if rank == 0 else f"[rank {rank}] {layout}"))
     logger.addHandler(handler)
-    logger.setLevel(level_for(verbosity))
+    logger.setLevel(level_for(verbosity) if rank == 0 else max(level_for(verbosity), logging.ERROR))
     return logger
