@@ -33,7 +33,10 @@ FAST_SETTINGS = ["train.epochs=2", "train.milestones=[1]", "train.batch_size=8",
                  "memory.k_total=8"]
 
 
-def run_arguments(protocol, method, out, backbone="pointnetvlad", extra=()) -> list[str]:
+def run_arguments(protocol, method, out, backbone="minkloc3d", extra=()) -> list[str]:
+    # MinkLoc3D by default: on CPU a tiny LifelongPR run took 91 s against PointNetVLAD's 249 s
+    # (one pair, same load), and what these runs check does not depend on the backbone (each
+    # backbone has tests of its own)
     args = ["run", "--protocol", str(protocol), "--method", method, "--backbone", backbone,
             "--out", str(out)]
     for item in FAST_SETTINGS + list(extra):
