@@ -153,7 +153,11 @@ def test_jobs_run_the_batch_two_at_a_time_with_bases_shared_and_the_report_last(
                          JOBS="2", THREADS="3", RUN_HOLD=str(seq / "ft-seed0"), RUN_AWAIT=str(seq / "ft-seed1"))
     assert done.returncode == 0, done.stderr
     runs = [c for c in calls if c.startswith("run ")]
-    assert [c.split()[1] for c in runs] == [str(seq / f"{m}-seed{s}") for m in ("ft", "incloud") for s in (0, 1)]
+    started = [c.split()[1] for c in runs]
+    # each fake logs its start a moment after it is launched, so two launched together may log
+    # in either order: FT's two first, InCloud's two after
+    assert sorted(started[:2]) == [str(seq / f"ft-seed{s}") for s in (0, 1)]
+    assert sorted(started[2:]) == [str(seq / f"incloud-seed{s}") for s in (0, 1)]
     assert all("threads=3" in c for c in runs)
     assert int((tmp_path / "fake" / "most").read_text()) == 2
     # each InCloud run loads its seed's FT first stage, chosen when it started
@@ -176,7 +180,7 @@ def test_a_failed_job_stops_new_starts_and_the_batch_but_not_the_runs_going(tmp_
     assert "failed" in done.stderr
     started = [c.split()[1] for c in calls if c.startswith("run ")]
     # the slot the failed run freed is not used: no run starts after it
-    assert started == [str(out / "tau-0.5-seed0"), str(out / "tau-0.5-seed1")]
+    assert sorted(started) == [str(out / "tau-0.5-seed0"), str(out / "tau-0.5-seed1")]  # (either order)
     assert calls[-1] == f"end {out / 'tau-0.5-seed1'}"  # the run going beside it finished
     assert "report" not in calls
 
