@@ -259,7 +259,7 @@ def test_a_finished_run_is_not_taken_for_a_run_on_changed_data(protocol, tmp_pat
     assert main(_run_args(two, "ft", out)) == 0
 
 
-def test_shared_base_model_gives_the_same_run(protocol, tmp_path, capsys):
+def test_shared_base_model_gives_the_same_run(protocol, tmp_path, capsys, monkeypatch):
     """InCloud, Joint and LifelongPR started from FT's stage_0.pt reach exactly the recall matrix
     of a run that trains its first stage itself (same seed, CPU): sharing the base changes
     nothing, so a batch whose base is gone (experiments/base_model.sh) gives the same numbers."""
@@ -276,7 +276,12 @@ def test_shared_base_model_gives_the_same_run(protocol, tmp_path, capsys):
         shared = json.loads((tmp_path / f"{method}-shared" / "results.json").read_text())
         assert shared["recall_matrix"] == own["recall_matrix"], method
     assert main(_run_args(two, "incloud", tmp_path / "own")) == 0
+    from lifelongpr.engine import runner
+    reads = []
+    monkeypatch.setattr(runner, "load_checkpoint", lambda path: reads.append(Path(path)) or load_checkpoint(path))
     assert main(_run_args(two, "incloud", tmp_path / "shared", [f"base_model={base}"])) == 0
+    assert reads.count(base) == 1  # checked before the run writes, then trained from: read once
+    monkeypatch.undo()
     own = json.loads((tmp_path / "own" / "results.json").read_text())
     shared = json.loads((tmp_path / "shared" / "results.json").read_text())
     assert shared["recall_matrix"] == own["recall_matrix"]

@@ -102,6 +102,7 @@ class LifelongRun:
         self.threads = torch.get_num_threads()  # read again when the run starts (cfg.threads)
         self.platform: dict = {}  # compute_platform, when the run starts
         self._base_numerics: dict = {}  # the threads and platform of the base model, once loaded
+        self._base_weights: dict | None = None  # its weights, once loaded and checked
 
     # ------------------------------------------------------------------------------------------
 
@@ -471,6 +472,13 @@ class LifelongRun:
     # ------------------------------------------------------------------------------------------
 
     def _load_base_model(self, model) -> dict:
+        """The weights of ``cfg.base_model`` (:meth:`_read_base_model`), read once: a new run
+        checks them before it writes anything and then trains from the same weights."""
+        if self._base_weights is None:
+            self._base_weights = self._read_base_model(model)
+        return self._base_weights
+
+    def _read_base_model(self, model) -> dict:
         """The weights of ``cfg.base_model``, checked to be what this run's first stage would
         train: a plain first stage, the same first environment (its name, and its data where the
         base records their digest), backbone, seed and ``train`` settings. Anything else is
