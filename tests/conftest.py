@@ -1,8 +1,20 @@
 """Fixtures shared by several test modules."""
 
+import os
 from pathlib import Path
 
-import pytest
+# One torch (and BLAS) thread per test process, set before torch is imported: pytest runs two
+# processes (pyproject's -n 2), and a thread pool that spans a core another process is busy on
+# waits at every barrier: a tiny LifelongPR run beside two busy processes took 181 s on torch's
+# two threads and 12.5 s on one. Subprocesses that tests start inherit it. A value given in the
+# environment is kept.
+for _variable in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+    os.environ.setdefault(_variable, "1")
+
+import pytest  # noqa: E402
+import torch  # noqa: E402
+
+torch.set_num_threads(int(os.environ["OMP_NUM_THREADS"]))
 
 
 @pytest.fixture(scope="session")

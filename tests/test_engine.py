@@ -149,6 +149,16 @@ def test_resume_refuses_another_configuration(protocol, tmp_path, capsys):
     assert "train.lr" in err and "memory.tau" in err
 
 
+def _count_threads_without_starting_them(patch: pytest.MonkeyPatch) -> None:
+    """torch reports the thread count a run sets but goes on computing on the one thread the
+    suite runs on: the tests below check what a run records and says of its threads, and a real
+    second thread beside the other test process waits at every barrier (200-330 s a test, against
+    5-10 s on one)."""
+    count = [torch.get_num_threads()]
+    patch.setattr(torch, "set_num_threads", lambda n: count.__setitem__(0, n))
+    patch.setattr(torch, "get_num_threads", lambda: count[0])
+
+
 def test_a_run_records_its_threads_and_platform_and_warns_when_it_resumes_on_others(protocol, tmp_path,
                                                                                     monkeypatch, capsys):
     """Float sums split over torch threads, and CPU kernels (AVX2, AVX512) round differently: a
@@ -162,8 +172,8 @@ def test_a_run_records_its_threads_and_platform_and_warns_when_it_resumes_on_oth
     out = tmp_path / "run"
     here = compute_platform(torch.device("cpu"))
     assert here["torch"] == torch.__version__ and here["cpu_capability"] and here["cpu"]
-    before = torch.get_num_threads()
-    try:
+    with pytest.MonkeyPatch.context() as threads:
+        _count_threads_without_starting_them(threads)
         stop_run_after_saves(monkeypatch, 3)  # epochs 1 and 2 of the first stage, then its end
         assert main(_run_args(two, "ft", out, ["threads=1"])) == 128 + signal.SIGTERM
         monkeypatch.undo()
@@ -174,8 +184,6 @@ def test_a_run_records_its_threads_and_platform_and_warns_when_it_resumes_on_oth
         save_checkpoint(out / "checkpoint.pt", state)
         capsys.readouterr()
         assert main(_run_args(two, "ft", out, ["threads=2"])) == 0
-    finally:
-        torch.set_num_threads(before)
     err = capsys.readouterr().err
     assert "trained so far on 1 torch threads, continues on 2" in err and "threads=1" in err
     assert f"another platform (cpu_capability 'OTHER' -> {here['cpu_capability']!r})" in err
@@ -191,8 +199,8 @@ def test_a_base_model_carries_the_threads_and_platform_that_trained_it(protocol,
 
     two = _two_env_protocol(protocol, tmp_path)
     here = compute_platform(torch.device("cpu"))
-    before = torch.get_num_threads()
-    try:
+    with pytest.MonkeyPatch.context() as threads:
+        _count_threads_without_starting_them(threads)
         assert main(_run_args(two, "ft", tmp_path / "ft", ["threads=1"])) == 0
         base = tmp_path / "ft" / "stage_0.pt"
         state = load_checkpoint(base)
@@ -205,8 +213,6 @@ def test_a_base_model_carries_the_threads_and_platform_that_trained_it(protocol,
         moved = tmp_path / "elsewhere.pt"
         save_checkpoint(moved, state)
         assert main(_run_args(two, "incloud", tmp_path / "moved", ["threads=2", f"base_model={moved}"])) == 0
-    finally:
-        torch.set_num_threads(before)
     err = capsys.readouterr().err
     assert f"its base model {moved} was trained on 1 torch threads, continues on 2" in err
     assert f"another platform (cpu_capability 'OTHER' -> {here['cpu_capability']!r})" in err

@@ -7,14 +7,6 @@ from lifelongpr.errors import LifelongPRError
 from lifelongpr.models.minkloc3d import MinkLoc3D, MinkLoc3Dv2
 
 
-@pytest.fixture(autouse=True)
-def two_threads():
-    old = torch.get_num_threads()
-    torch.set_num_threads(2)
-    yield
-    torch.set_num_threads(old)
-
-
 def clouds(b=2, n=512, seed=0):
     return torch.rand(b, n, 3, generator=torch.Generator().manual_seed(seed)) * 0.6 - 0.3
 

@@ -109,9 +109,11 @@ def test_same_outputs_as_public_conv2d_layout(mode):
     ref.load_state_dict({k: v.reshape(ref.state_dict()[k].shape) for k, v in ours.state_dict().items()})
     ours.train(mode == "train"), ref.train(mode == "train")
     x, p = _clouds(), 0.05 * _clouds(seed=7)
+    # the two layouts sum in other orders: on one thread train mode's batch statistics put one
+    # output in 768 up to 2e-4 apart, while a weight read in the wrong layout moves them by tenths
     with torch.no_grad():
-        torch.testing.assert_close(ours(x), ref(x), atol=1e-4, rtol=1e-4)
-        torch.testing.assert_close(ours(x, p), ref(x, p), atol=1e-4, rtol=1e-4)
+        torch.testing.assert_close(ours(x), ref(x), atol=1e-3, rtol=1e-3)
+        torch.testing.assert_close(ours(x, p), ref(x, p), atol=1e-3, rtol=1e-3)
 
 
 def test_public_state_dict_loads():

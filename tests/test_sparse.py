@@ -18,14 +18,6 @@ for _name in ("spconv", "minkowski"):  # optional backends join every test when 
 OPTIONAL = [b for b in BACKENDS if b != "torch"]
 
 
-@pytest.fixture(autouse=True)
-def two_threads():
-    old = torch.get_num_threads()
-    torch.set_num_threads(2)
-    yield
-    torch.set_num_threads(old)
-
-
 def random_set(batch=2, grid=8, density=0.3, seed=0):
     g = torch.Generator().manual_seed(seed)
     occ = torch.rand(batch, grid, grid, grid, generator=g) < density
