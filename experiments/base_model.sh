@@ -12,13 +12,20 @@ shared_base() {
   shift
   shared=()
   if [ -f "$run/config.json" ]; then
-    recorded=$(python -c 'import json, sys; print((json.load(open(sys.argv[1])).get("config") or {}).get("base_model") or "")' "$run/config.json")
+    recorded=$(recorded_base "$run")
     if [ -n "$recorded" ]; then shared=(--set "base_model=$recorded"); fi
     return 0
   fi
   for base in "$@"; do
     if [ -f "$base" ]; then shared=(--set "base_model=$base"); return 0; fi
   done
+}
+# The base model a started run recorded in its config.json (empty when it trained its own first
+# stage or has not started).
+#   recorded_base RUN_DIR   prints the path
+recorded_base() {
+  [ -f "$1/config.json" ] || return 0
+  python -c 'import json, sys; print((json.load(open(sys.argv[1])).get("config") or {}).get("base_model") or "")' "$1/config.json"
 }
 # True when RUN_DIR has not started (no config.json): only then is its base chosen, so that a batch
 # looks for candidates (other_bases loads each file it offers) for the runs still to start, not

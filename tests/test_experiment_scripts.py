@@ -206,14 +206,13 @@ def test_every_sweep_runs_through_the_job_slots_and_reports_last(tmp_path):
     # script, its arguments, its runs of seed S (the base-training one first), the runs whose first
     # stage the later runs of the seed may load
     out = tmp_path / "out"
-    h2h = Path("results/head_to_head/synth-seq2")  # the default H2H, under the batch's folder
     rows = ["a-random-random", "b-random-greedy", "c-greedy-random", "d-greedy-greedy", "e-greedy-infoq"]
     cases = [
         ("ablations.sh", [str(out / "abl"), "0 1"],
-         lambda s: [out / "abl" / f"{r}-seed{s}" for r in rows] + [h2h / f"lifelongpr-seed{s}"]
-         + [out / "abl" / f"{r}-seed{s}" for r in ("strategy-one-stage", "strategy-prompt-only", "diversity-spatial")],
-         # row (a)'s, or after row (f) ran, the head-to-head's (lifelongpr's plain first stage)
-         lambda s: (out / "abl" / f"a-random-random-seed{s}", h2h / f"lifelongpr-seed{s}")),
+         lambda s: [out / "abl" / f"{r}-seed{s}" for r in rows + ["f-full", "strategy-one-stage",
+                                                                  "strategy-prompt-only", "diversity-spatial"]],
+         # row (a)'s: every row of a seed, the full method's included, starts from its first stage
+         lambda s: (out / "abl" / f"a-random-random-seed{s}",)),
         ("plus.sh", [str(out / "plus"), "0 1", "synth-seq2", "plus plus-pool"],
          lambda s: [out / "plus" / "synth-seq2" / f"{r}-seed{s}" for r in ("plus", "plus-pool")],
          lambda s: (out / "plus" / "synth-seq2" / f"plus-seed{s}",)),
@@ -305,3 +304,37 @@ def test_base_candidates_are_looked_for_only_for_runs_that_start_and_load_one(tm
     assert len([c for c in calls if c.startswith("run ")]) == 4
     # only the new InCloud run (seed 1) looked at the other sequence's base of its seed
     assert loads.read_text().split() == [str(out / "synth-seq2" / "ft-seed1" / "stage_0.pt")]
+
+
+def test_every_ablation_row_of_a_seed_takes_the_first_stage_row_a_recorded(tmp_path):
+    # row (a) loaded a base from elsewhere, and the head-to-head's folder has since got a base of
+    # the same seed (trained on another machine: another model): the later rows still follow row (a)
+    out, h2h = tmp_path / "abl", tmp_path / "h2h"
+    first = out / "a-random-random-seed0"
+    first.mkdir(parents=True)
+    recorded = tmp_path / "elsewhere" / "stage_0.pt"
+    recorded.parent.mkdir()
+    recorded.write_bytes(b"x")
+    (first / "config.json").write_text(json.dumps({"config": {"base_model": str(recorded)}}))
+    newer = h2h / "synth-seq2" / "ft-seed0" / "stage_0.pt"
+    newer.parent.mkdir(parents=True)
+    newer.write_bytes(b"x")
+    done, calls = _batch(tmp_path, "ablations.sh", [str(out), "0"], H2H=str(h2h))
+    assert done.returncode == 0, done.stderr
+    runs = [c for c in calls if c.startswith("run ")]
+    assert len(runs) == 9
+    assert all(f"--set base_model={recorded}" in c for c in runs), runs
+    # with that file gone, the later rows load row (a)'s own stage_0.pt (the same model), still
+    # not the head-to-head's
+    recorded.unlink()
+    for row in out.iterdir():
+        if row != first and row.is_dir():
+            for f in row.iterdir():
+                f.unlink()
+            row.rmdir()
+    (tmp_path / "fake" / "calls.log").unlink()
+    done, calls = _batch(tmp_path, "ablations.sh", [str(out), "0"], H2H=str(h2h))
+    assert done.returncode == 0, done.stderr
+    later = [c for c in calls if c.startswith("run ") and c.split()[1] != str(first)]
+    assert len(later) == 8
+    assert all(f"--set base_model={first / 'stage_0.pt'}" in c for c in later), later
