@@ -78,7 +78,14 @@ start_job() {
       OPENBLAS_NUM_THREADS="$jobs_threads" "$@"
   fi
   if [ "$jobs_limit" -eq 1 ]; then
-    "$@"
+    # in the background all the same, waited for at once: bash runs a trap only once its foreground
+    # command has ended, so a stop sent to the batch alone would leave a foreground run going
+    local status=0
+    "$@" &
+    jobs_pids=("$!")
+    wait "$!" || status=$?
+    jobs_pids=()
+    return "$status"  # a failed run stops the batch here (set -e)
   else
     wait_for_slot
     "$@" &

@@ -8,6 +8,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 SCRIPT = Path(__file__).resolve().parents[1] / "experiments" / "base_model.sh"
 
 
@@ -57,7 +59,7 @@ def test_a_missing_base_falls_back_to_the_first_sibling_that_has_one(tmp_path):
 
 
 def test_bases_of_the_other_sequence_are_offered_only_when_they_record_their_data(tmp_path):
-    torch = __import__("pytest").importorskip("torch")
+    torch = pytest.importorskip("torch")
     bindir = tmp_path / "bin"
     bindir.mkdir()
     # a wrapper, not a link: a link to a virtual environment's interpreter would leave the
@@ -243,7 +245,8 @@ def test_an_unknown_plus_row_stops_the_batch_before_any_run(tmp_path):
     assert not [c for c in calls if c.startswith("run ")]
 
 
-def test_stopping_the_batch_stops_its_runs(tmp_path):
+@pytest.mark.parametrize("jobs", ["1", "2"])
+def test_stopping_the_batch_stops_its_runs(tmp_path, jobs):
     import signal
     import time
 
@@ -257,7 +260,7 @@ def test_stopping_the_batch_stops_its_runs(tmp_path):
     # the run waits for a file that never comes (up to a minute): only a signal ends it sooner
     batch = subprocess.Popen(["bash", str(SCRIPT.parent / "tau_sweep.sh"), str(out), "0"], cwd=tmp_path,
                              env={**inherited, "PATH": f"{fake}{os.pathsep}{os.environ['PATH']}",
-                                  "FAKE_DIR": str(fake), "JOBS": "2", "RUN_HOLD": str(held),
+                                  "FAKE_DIR": str(fake), "JOBS": jobs, "RUN_HOLD": str(held),
                                   "RUN_AWAIT": str(tmp_path / "never")},
                              stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     try:
