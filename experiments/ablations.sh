@@ -45,16 +45,8 @@ for row in a-random-random b-random-greedy c-greedy-random d-greedy-greedy e-gre
   for seed in $seeds; do
     wait_for_slot
     run="$out/$row-seed$seed"
-    first="$out/a-random-random-seed$seed"
     bases=()
-    if needs_base "$run"; then
-      if [ "$run" = "$first" ]; then
-        mapfile -t bases < <(plain_bases "$h2h/synth-seq2" "$seed"; other_bases "$h2h" synth-seq2 "$seed")
-      else
-        # every later row takes row (a)'s first stage: the base it loaded, or the one it trained
-        bases=("$(recorded_base "$first")" "$first/stage_0.pt")
-      fi
-    fi
+    needs_base "$run" && mapfile -t bases < <(row_bases "$out/a-random-random-seed$seed" "$run" "$h2h" synth-seq2 "$seed")
     shared_base "$run" "${bases[@]}"
     sets=(--set "name=$row")
     for s in $(settings "$row"); do sets+=(--set "$s"); done

@@ -57,3 +57,19 @@ other_bases() {
     done
   done
 }
+# The base candidates of a run in a batch whose rows of a seed all share one first stage (the
+# ablations, plus.sh): the seed's first row looks for a plain first stage this machine already
+# has (the head-to-head's of its seed, then the other sequence's; with none it trains its own);
+# every later row takes the first row's (the base it recorded, else its own stage_0.pt, the same
+# model). Never a head-to-head base found later: one trained on another machine kind is another
+# model, and it would split the seed's rows across two first stages.
+#   row_bases FIRST_RUN RUN H2H_DIR PROTOCOL SEED   prints the candidate paths, one a line
+row_bases() {
+  if [ "$2" = "$1" ]; then
+    plain_bases "$3/$4" "$5"
+    other_bases "$3" "$4" "$5"
+  else
+    recorded_base "$1"
+    echo "$1/stage_0.pt"
+  fi
+}

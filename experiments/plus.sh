@@ -1,11 +1,12 @@
 #!/usr/bin/env bash
 # lifelongpr-plus against the faithful method, MinkLoc3D, synth-seq1 and synth-seq2, 5 seeds, and
-# its parts one at a time (the ablation the variant is judged by). Every run starts from the
-# head-to-head batch's plain first stage of its seed (ft-seedS/stage_0.pt, as lifelongpr there, or
-# a sibling's where FT's is gone: experiments/base_model.sh),
-# so the runs differ only from the second environment on and pair with the head-to-head's
-# lifelongpr-seedS in one report; where none of those is on this machine, the later rows load the
-# first row's (the same plain first stage, trained once). Resumable run by run.
+# its parts one at a time (the ablation the variant is judged by). The rows of a seed share one
+# plain first stage (experiments/base_model.sh, row_bases: the head-to-head's of that seed where
+# this machine still has it, else the one the first row trains), so they differ only from the
+# second environment on; the first row, `lifelongpr`, is the faithful method itself, run here from
+# that stage rather than taken from the head-to-head, whose first stages were trained on other
+# machine kinds (other models). The report pairs every row with it and with the head-to-head's
+# baselines (their first stages may differ: the report names those seeds). Resumable run by run.
 #   bash experiments/plus.sh [OUT] [SEEDS] [PROTOCOLS] [ROWS]   (JOBS=N: N runs at once, jobs.sh)
 set -euo pipefail
 . "$(dirname "$0")/base_model.sh"
@@ -13,10 +14,11 @@ set -euo pipefail
 out=${1:-results/plus}
 seeds=${2:-"0 1 2 3 4"}
 protocols=${3:-"synth-seq1 synth-seq2"}
-rows=${4:-"plus plus-float16 plus-teacher-prompt plus-pool pool-float32"}
+rows=${4:-"lifelongpr plus plus-float16 plus-teacher-prompt plus-pool pool-float32"}
 h2h=${H2H:-results/head_to_head}
 settings() {  # the --set overrides of a row, on top of the shipped lifelongpr-plus settings
   case $1 in
+    lifelongpr) ;;                                               # the faithful method (--method lifelongpr)
     plus) ;;                                                     # int8 replay: 3.99x the pairs
     plus-float16) echo "method.replay_storage=float16" ;;        # 2x the pairs
     plus-float32) echo "method.replay_storage=float32" ;;        # the faithful memory (a check)
@@ -38,24 +40,31 @@ for protocol in $protocols; do
   # row by row, each over the seeds: with JOBS > 1 every seed's first row has started (it trains
   # the seed's base where the head-to-head's is gone) before the rows that load it
   for row in $rows; do
+    method=lifelongpr-plus
+    [ "$row" = lifelongpr ] && method=lifelongpr
     for seed in $seeds; do
+      run="$out/$protocol/$row-seed$seed"
       sets=(--set "name=$row")
       for s in $(settings "$row"); do sets+=(--set "$s"); done
       wait_for_slot
       bases=()
-      if needs_base "$out/$protocol/$row-seed$seed"; then
-        mapfile -t bases < <(plain_bases "$h2h/$protocol" "$seed"; other_bases "$h2h" "$protocol" "$seed")
-        bases+=("$out/$protocol/$first_row-seed$seed/stage_0.pt")
-      fi
-      shared_base "$out/$protocol/$row-seed$seed" "${bases[@]}"
-      start_job lifelongpr run --protocol "data/$protocol/protocol.yaml" --method lifelongpr-plus --backbone minkloc3d \
+      needs_base "$run" && mapfile -t bases < <(row_bases "$out/$protocol/$first_row-seed$seed" "$run" "$h2h" "$protocol" "$seed")
+      shared_base "$run" "${bases[@]}"
+      start_job lifelongpr run --protocol "data/$protocol/protocol.yaml" --method "$method" --backbone minkloc3d \
         --config configs/experiments/small.yaml --seed "$seed" --quiet \
-        --out "$out/$protocol/$row-seed$seed" "${sets[@]}" "${shared[@]}"
+        --out "$run" "${sets[@]}" "${shared[@]}"
     done
   done
 done
 finish_jobs
+# the faithful method's runs of the head-to-head join the report only when this batch ran none of
+# its own (the same label and seed twice would be an error)
+h2h_methods="ft incloud joint ccl"
+[[ " $rows " == *" lifelongpr "* ]] || h2h_methods+=" lifelongpr"
 for protocol in $protocols; do
-  # with the faithful method's runs of the same seeds, so that summary.json pairs them
-  lifelongpr report "$out/$protocol" "$h2h/$protocol" --out "$out/$protocol/report"
+  baselines=()
+  for method in $h2h_methods; do
+    for run in "$h2h/$protocol/$method"-seed*; do [ -d "$run" ] && baselines+=("$run"); done
+  done
+  lifelongpr report "$out/$protocol" "${baselines[@]}" --out "$out/$protocol/report"
 done

@@ -96,7 +96,7 @@ def test_every_batch_script_parses():
 FAKE_LIFELONGPR = r"""#!/usr/bin/env bash
 set -eu
 log=$FAKE_DIR/calls.log
-if [ "$1" != run ]; then echo "$1" >> "$log"; exit 0; fi
+if [ "$1" != run ]; then echo "$1" >> "$log"; echo "$*" >> "$FAKE_DIR/$1.args"; exit 0; fi
 out="" prev=""
 for arg in "$@"; do [ "$prev" = --out ] && out=$arg; prev=$arg; done
 bump() {
@@ -341,3 +341,23 @@ def test_every_ablation_row_of_a_seed_takes_the_first_stage_row_a_recorded(tmp_p
     later = [c for c in calls if c.startswith("run ") and c.split()[1] != str(first)]
     assert len(later) == 8
     assert all(f"--set base_model={first / 'stage_0.pt'}" in c for c in later), later
+
+
+def test_plus_runs_the_faithful_method_from_its_rows_base_and_reports_it_with_the_baselines(tmp_path):
+    out, h2h = tmp_path / "plus", tmp_path / "h2h"
+    for method in ("ft", "incloud", "lifelongpr"):  # the head-to-head's finished runs of seed 0
+        (h2h / "synth-seq2" / f"{method}-seed0").mkdir(parents=True)
+    done, calls = _batch(tmp_path, "plus.sh", [str(out), "0", "synth-seq2", "lifelongpr plus"], H2H=str(h2h))
+    assert done.returncode == 0, done.stderr
+    runs = {c.split()[1]: c for c in calls if c.startswith("run ")}
+    faithful, plus = runs[str(out / "synth-seq2" / "lifelongpr-seed0")], runs[str(out / "synth-seq2" / "plus-seed0")]
+    assert "--method lifelongpr " in faithful and "--method lifelongpr-plus " in plus
+    # the head-to-head has no stage_0.pt here: the faithful row trains the base, the plus row loads it
+    assert "base_model" not in faithful
+    assert f"--set base_model={out / 'synth-seq2' / 'lifelongpr-seed0' / 'stage_0.pt'}" in plus
+    report = (tmp_path / "fake" / "report.args").read_text().split()
+    assert str(out / "synth-seq2") in report
+    assert str(h2h / "synth-seq2" / "ft-seed0") in report and str(h2h / "synth-seq2" / "incloud-seed0") in report
+    # not the head-to-head's faithful runs: this batch has its own, of the same label and seeds
+    assert str(h2h / "synth-seq2" / "lifelongpr-seed0") not in report
+
