@@ -14,7 +14,7 @@ set -euo pipefail
 out=${1:-results/plus}
 seeds=${2:-"0 1 2 3 4"}
 protocols=${3:-"synth-seq1 synth-seq2"}
-rows=${4:-"lifelongpr plus plus-float16 plus-teacher-prompt plus-pool pool-float32"}
+rows=${4:-"lifelongpr plus plus-float16 plus-teacher-prompt plus-pool pool-float32 plus-forgetting"}
 h2h=${H2H:-results/head_to_head}
 settings() {  # the --set overrides of a row, on top of the shipped lifelongpr-plus settings
   case $1 in
@@ -27,6 +27,8 @@ settings() {  # the --set overrides of a row, on top of the shipped lifelongpr-p
     plus-pool) echo "method.prompt_pool=true method.teacher_prompt=true" ;;
     # the pool alone, on the faithful float32 memory: what the pool does without the extra pairs
     pool-float32) echo "method.replay_storage=float32 method.prompt_pool=true method.teacher_prompt=true" ;;
+    # the stored pairs the model forgets most, not the most diverse ones, when a share shrinks
+    plus-forgetting) echo "memory.forget=forgetting" ;;
     plus-infonce-*) echo "method.infonce_weight=${1#plus-infonce-}" ;;  # W from infonce_sweep.sh
     *) echo "plus.sh: unknown row $1" >&2; exit 2 ;;
   esac

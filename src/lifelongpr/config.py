@@ -225,7 +225,8 @@ class MemoryConfig:
 
     k_total: int = 256
     select: typing.Literal["random", "greedy"] = "random"
-    forget: typing.Literal["random", "greedy"] = "random"
+    # "forgetting" (beyond the paper): keep the stored samples the model has forgotten most
+    forget: typing.Literal["random", "greedy", "forgetting"] = "random"
     infoq: bool = False
     tau: float = 4.0
     alpha: float = 4.0

@@ -521,7 +521,7 @@ def collate_pairs(pairs: Sequence[PairKey], datasets: Mapping[str, TupleDataset]
     return _collate(sources, items, cloud_transform, batch_transform)
 
 
-class _StoredReader:
+class StoredReader:
     """A reader that gives each cloud back as a replay memory of ``storage`` keeps it (a class,
     not a closure, so that data-loader worker processes can receive it)."""
 
@@ -557,7 +557,7 @@ class TrainingSet(torch.utils.data.Dataset):
             return TupleDataset(source.tuples, reader=reader, cache=cache)
         storage = check_storage(source.stored_as, f"source {source.name!r}: stored_as")
         # a cache shared with other sources is keyed by path alone: the stored form keeps its own
-        return TupleDataset(source.tuples, reader=_StoredReader(reader, storage), cache=bool(cache))
+        return TupleDataset(source.tuples, reader=StoredReader(reader, storage), cache=bool(cache))
 
     @property
     def num_samples(self) -> int:

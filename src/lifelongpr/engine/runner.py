@@ -243,7 +243,8 @@ class LifelongRun:
 
     def _run(self, state: dict | None, model) -> dict:
         from ..data.benchmark import load_training_tuples
-        from ..data.loader import TrainingSource
+        from ..data.clouds import read_submap
+        from ..data.loader import StoredReader, TrainingSource
         from ..evaluation import RecallMatrix
         from ..memory import ReplayMemory, SelectionPolicy
         from ..strategies.base import StageContext
@@ -307,6 +308,13 @@ class LifelongRun:
             return compute_descriptors(model, list(paths), self.device, cfg.train.eval_batch_size,
                                        self.precision, progress=label if self.progress else None,
                                        cache=eval_cache)
+
+        def describe_stored(paths, label):
+            # old environments' clouds as the replay memory keeps them (float16 / int8 in
+            # lifelongpr-plus): a run has nothing else of an environment it has left
+            return compute_descriptors(model, list(paths), self.device, cfg.train.eval_batch_size,
+                                       self.precision, reader=StoredReader(read_submap, memory_storage),
+                                       progress=label if self.progress else None)
 
         def describe_with(module, paths):
             # float32 whatever the run's precision: what it computes (a prompt pool's keys) must
@@ -393,11 +401,17 @@ class LifelongRun:
                 mem_started = time.perf_counter()
                 tuples = tuples_of(stage)
                 features = None
-                if self.dist.is_main and (mcfg.select == "greedy" or mcfg.forget == "greedy" or mcfg.infoq):
+                current = None
+                if self.dist.is_main and policy.needs_features:
                     features = self._memory_features(model, describe, tuples)
+                if self.dist.is_main and policy.needs_current_features:
+                    # the stored anchors as this stage's model sees them: their forgetting
+                    current = {name: self._memory_features(model, describe_stored, memory.anchor_paths(name))
+                               for name in memory.environments()}
                 rng = np.random.default_rng(derive_seed(cfg.seed, stage, 104729))
                 if self.dist.is_main:  # replay selection and InfoQ: rank 0, then broadcast
-                    memory.update(env.name, tuples, policy, features=features, rng=rng)
+                    memory.update(env.name, tuples, policy, features=features, rng=rng,
+                                  current_features=current)
                 if self.dist.active:
                     memory.load_state_dict(self.dist.broadcast_object(memory.state_dict()))
                 memory_seconds = time.perf_counter() - mem_started
@@ -583,9 +597,11 @@ class LifelongRun:
     def _prompt_cfg(self) -> dict:
         return self.strategy.prompt_settings()
 
-    def _memory_features(self, model, describe, tuples) -> np.ndarray:
-        """The current model's L2-normalised descriptors of the environment's training submaps."""
-        features = describe([t.path for t in tuples], "memory features").astype(np.float64)
+    def _memory_features(self, model, describe, clouds) -> np.ndarray:
+        """The current model's L2-normalised descriptors of ``clouds`` (training tuples, or
+        paths of stored clouds)."""
+        paths = [c if isinstance(c, str) else c.path for c in clouds]
+        features = describe(paths, "memory features").astype(np.float64)
         norms = np.linalg.norm(features, axis=1, keepdims=True)
         return features / np.maximum(norms, 1e-12)
 

@@ -17,7 +17,9 @@ only enforces the budget:
   3. the new environment's anchors are chosen by ``policy.choose`` among the tuples with positives;
      each anchor's positive is drawn uniformly (``rng``) among its positives;
   4. every old environment is shrunk to its new quota by ``policy.keep`` on the stored anchors'
-     positions and features (the features given when that environment was added).
+     positions and features (the features given when that environment was added; with ``forget:
+     forgetting`` also the current model's features of those anchors, ``current_features``, in
+     the order of :meth:`ReplayMemory.anchor_paths`).
 
 Unlike the public InCloud buffer (REFERENCE.md section 4), every environment holds exactly its
 quota after every update.
@@ -132,14 +134,25 @@ class ReplayMemory:
             raise LifelongPRError(f"replay memory: unknown environment {env!r}; stored: {self._order}")
         return [(int(a), int(p)) for a, p in self._envs[env].pairs]
 
+    def anchor_paths(self, env: str) -> list[str]:
+        """The stored anchors' cloud paths of ``env``, in the order of its pairs (the rows
+        ``update``'s ``current_features`` gives for it)."""
+        if env not in self._envs:
+            raise LifelongPRError(f"replay memory: unknown environment {env!r}; stored: {self._order}")
+        e = self._envs[env]
+        return [e.clouds[a].path for a, _ in e.pairs]
+
     def _warn(self, message: str) -> None:
         self.warnings.append(message)
         log.warning(message)
 
     # ------------------------------------------------------------------ update
-    def update(self, env_name: str, tuples, policy: SelectionPolicy, features=None, rng=None) -> dict[str, int]:
+    def update(self, env_name: str, tuples, policy: SelectionPolicy, features=None, rng=None,
+               current_features=None) -> dict[str, int]:
         """Add environment ``env_name`` (its training tuples and, for greedy / InfoQ policies, their
         descriptors ``(len(tuples), d)``), re-allocate and shrink the old environments.
+        ``current_features`` (``forget: forgetting`` only): ``{environment: (pairs, d)}``, the
+        current model's descriptors of every old environment's stored anchors.
         Returns the new quotas."""
         if not isinstance(policy, SelectionPolicy):
             raise LifelongPRError(f"replay memory: policy must be a SelectionPolicy, got {type(policy).__name__}")
@@ -166,6 +179,8 @@ class ReplayMemory:
             if missing:
                 raise LifelongPRError(f"replay memory: greedy forgetting needs stored features, but {missing} "
                                       "were added without features")
+        if policy.needs_current_features:
+            current_features = self._check_current(current_features)
         if policy.infoq:
             missing = [e for e in self._order if self._envs[e].infoq is None]
             if missing:
@@ -240,7 +255,8 @@ class ReplayMemory:
         for name, q in zip(self._order, quotas[:-1]):
             e = self._envs[name]
             if q < len(e.pairs):
-                keeps[name] = policy.keep(e.anchor_positions, e.anchor_features, q, rng)
+                current = current_features.get(name) if policy.needs_current_features else None
+                keeps[name] = policy.keep(e.anchor_positions, e.anchor_features, q, rng, current=current)
         for name, keep in keeps.items():
             self._shrink(self._envs[name], keep)
 
@@ -250,6 +266,29 @@ class ReplayMemory:
         for name in names:  # the invariant the public buffer breaks
             assert len(self._envs[name].pairs) == self._quotas[name], (name, self._quotas)
         return self.quotas
+
+    def _check_current(self, current_features) -> dict[str, np.ndarray]:
+        """``update``'s ``current_features``, checked: one ``(pairs, d)`` array per stored
+        environment (an environment added without features cannot have its forgetting measured)."""
+        current_features = dict(current_features or {})
+        missing = [e for e in self._order if e not in current_features]
+        unknown = sorted(set(current_features) - set(self._order))
+        if missing or unknown:
+            raise LifelongPRError(f"replay memory: forgetting by measured forgetting needs the current "
+                                  f"features of every stored environment's anchors; missing {missing}, "
+                                  f"unknown {unknown}")
+        checked = {}
+        for name in self._order:
+            e = self._envs[name]
+            if e.anchor_features is None:
+                raise LifelongPRError(f"replay memory: environment {name!r} was added without features; "
+                                      "its forgetting cannot be measured")
+            f = np.asarray(current_features[name], dtype=np.float64)
+            if f.ndim != 2 or f.shape[0] != len(e.pairs):
+                raise LifelongPRError(f"replay memory: current features of {name!r} must have shape "
+                                      f"({len(e.pairs)}, d), one row per stored anchor, got {f.shape}")
+            checked[name] = f
+        return checked
 
     @staticmethod
     def _shrink(e: _Env, keep: np.ndarray) -> None:

@@ -29,6 +29,7 @@ from dataclasses import dataclass, fields
 import numpy as np
 
 from lifelongpr.errors import LifelongPRError
+from lifelongpr.memory.forgetting import keep_most_forgotten, structure_forgetting
 from lifelongpr.memory.infoq import single_blas_thread
 
 __all__ = ["pair_scores", "sample_diversity", "greedy_select", "greedy_forget", "candidate_count",
@@ -197,6 +198,8 @@ def greedy_forget(positions, features, k: int, alpha: float, d_thr: float = 1000
 # --------------------------------------------------------------------------------------------------
 
 _MODES = ("random", "greedy")
+# forgetting by measured forgetting (lifelongpr.memory.forgetting) chooses among stored samples only
+_FORGET_MODES = _MODES + ("forgetting",)
 _DIVERSITY = ("spatial+feature", "spatial")
 
 #: Paper Table 4 rows: (select, forget, infoq allocation, prompt module).  Row (f) is (e) plus the
@@ -224,6 +227,10 @@ class SelectionPolicy:
     e = e^-4 = 0.018, within 2% of the full greedy's bound, at 0.45 s for 256 of Oxford's 21,711
     submaps (``benchmarks/bench_selection.py``; alpha 1 would be e = 0.37).
 
+    ``forget: "forgetting"`` (beyond the paper) keeps the stored samples the current model has
+    forgotten most (:func:`lifelongpr.memory.forgetting.structure_forgetting`), given their
+    current descriptors.
+
     ``diversity``: ``"spatial+feature"`` is Eq. 7's score; ``"spatial"`` keeps its spatial term alone
     (the feature term is computed on one constant feature, so it is 0 for every pair), which measures
     what the descriptors add to the selection. InfoQ always uses the descriptors.
@@ -244,8 +251,8 @@ class SelectionPolicy:
             raise LifelongPRError(f"policy.diversity must be one of {_DIVERSITY}, got {self.diversity!r}")
         if self.select not in _MODES:
             raise LifelongPRError(f"policy.select must be one of {_MODES}, got {self.select!r}")
-        if self.forget not in _MODES:
-            raise LifelongPRError(f"policy.forget must be one of {_MODES}, got {self.forget!r}")
+        if self.forget not in _FORGET_MODES:
+            raise LifelongPRError(f"policy.forget must be one of {_FORGET_MODES}, got {self.forget!r}")
         if not isinstance(self.infoq, (bool, np.bool_)):
             raise LifelongPRError(f"policy.infoq must be true or false, got {self.infoq!r}")
         self.infoq = bool(self.infoq)
@@ -261,8 +268,14 @@ class SelectionPolicy:
 
     @property
     def needs_features(self) -> bool:
-        """Greedy selection/forgetting and InfoQ need descriptors of the environment's tuples."""
-        return self.select == "greedy" or self.forget == "greedy" or self.infoq
+        """Greedy selection/forgetting, forgetting by measured forgetting and InfoQ need descriptors
+        of the environment's tuples (the last, as the reference its forgetting is measured from)."""
+        return self.select == "greedy" or self.forget in ("greedy", "forgetting") or self.infoq
+
+    @property
+    def needs_current_features(self) -> bool:
+        """Whether :meth:`keep` needs the current model's descriptors of the stored anchors."""
+        return self.forget == "forgetting"
 
     def info_quantity(self, features) -> float | None:
         """InfoQ of an environment's features when this policy allocates by InfoQ, else None."""
@@ -282,8 +295,10 @@ class SelectionPolicy:
         return greedy_select(positions, self._diversity_features(features, n), k, self.alpha,
                              self.d_thr, seed=rng)
 
-    def keep(self, positions, features, k: int, rng: np.random.Generator) -> np.ndarray:
-        """Sorted indices of the stored samples to keep (``k`` of them), by the ``forget`` rule."""
+    def keep(self, positions, features, k: int, rng: np.random.Generator, current=None) -> np.ndarray:
+        """Sorted indices of the stored samples to keep (``k`` of them), by the ``forget`` rule.
+        ``features``: their descriptors when stored; ``current``: the current model's (``forget:
+        forgetting`` only)."""
         n = len(positions)
         if k > n:
             raise LifelongPRError(f"forget: cannot keep {k} of {n} stored samples")
@@ -293,6 +308,10 @@ class SelectionPolicy:
             return np.zeros(0, dtype=np.int64)
         if self.forget == "random":
             return np.sort(rng.choice(n, size=k, replace=False)).astype(np.int64)
+        if self.forget == "forgetting":
+            if current is None:
+                raise LifelongPRError("forget: forgetting needs the current descriptors of the stored samples")
+            return keep_most_forgotten(structure_forgetting(features, current), k)
         return greedy_forget(positions, self._diversity_features(features, n), k, self.alpha,
                              self.d_thr, seed=rng)
 

@@ -1,0 +1,127 @@
+"""Replay by measured forgetting (beyond the paper): the score, the keep rule, the memory's update
+with the current descriptors, and a run that uses it."""
+
+import json
+
+import numpy as np
+import pytest
+from conftest import run_arguments
+from test_memory import make_env
+
+from lifelongpr.cli import main
+from lifelongpr.errors import LifelongPRError
+from lifelongpr.memory import ReplayMemory, SelectionPolicy, keep_most_forgotten, structure_forgetting
+
+
+def _unit(rng, m, d):
+    f = rng.standard_normal((m, d))
+    return f / np.linalg.norm(f, axis=1, keepdims=True)
+
+
+def test_the_score_by_hand_and_a_turned_space_forgets_nothing():
+    then = np.array([[1.0, 0.0], [0.0, 1.0], [1.0, 1.0]])
+    now = np.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 1.0]])
+    c = 1 / np.sqrt(2)
+    # pairs (0,1): 0 -> 0; (0,2): c -> -c; (1,2): c -> c
+    assert np.allclose(structure_forgetting(then, now), [c, 0.0, c])
+    rng = np.random.default_rng(0)
+    f = _unit(rng, 12, 8)
+    turn, _ = np.linalg.qr(rng.standard_normal((8, 8)))
+    # a rotation and a rescaling of the whole space keep every relation: no forgetting
+    assert np.allclose(structure_forgetting(f, 3.0 * f @ turn), 0.0, atol=1e-12)
+    # the same relations in another width of descriptor (only relations are compared)
+    assert np.allclose(structure_forgetting(f, np.hstack([f, np.zeros((12, 4))])), 0.0, atol=1e-12)
+    assert structure_forgetting(f[:1], f[:1]).tolist() == [0.0]
+
+
+def test_the_moved_samples_score_highest_and_are_kept():
+    rng = np.random.default_rng(1)
+    then = _unit(rng, 20, 16)
+    now = then + 0.01 * rng.standard_normal(then.shape)
+    now[[3, 11]] = _unit(rng, 2, 16)  # two samples the model no longer places where it did
+    scores = structure_forgetting(then, now)
+    assert set(np.argsort(-scores)[:2]) == {3, 11}
+    assert keep_most_forgotten(scores, 2).tolist() == [3, 11]
+    assert keep_most_forgotten([0.5, 0.5, 0.1], 1).tolist() == [0]  # a tie: the earlier one
+    assert keep_most_forgotten(scores, 0).tolist() == []
+
+
+@pytest.mark.parametrize("then, now, match", [
+    (np.ones((3, 2)), np.ones((4, 2)), "3 stored descriptors but 4"),
+    (np.ones((3, 2)), np.zeros((3, 2)), "all zero"),
+    (np.ones((3, 2)), np.full((3, 2), np.nan), "NaN"),
+    (np.ones(3), np.ones(3), r"\(m, d\)"),
+])
+def test_bad_descriptors_are_named(then, now, match):
+    with pytest.raises(LifelongPRError, match=match):
+        structure_forgetting(then, now)
+
+
+def test_bad_keep_counts_are_refused():
+    for k in (-1, 4, 1.5, True):
+        with pytest.raises(LifelongPRError, match="k must be an integer"):
+            keep_most_forgotten([0.1, 0.2, 0.3], k)
+
+
+def test_the_memory_keeps_the_anchors_the_current_model_forgot_most():
+    policy = SelectionPolicy(select="greedy", forget="forgetting", infoq=False)
+    assert policy.needs_features and policy.needs_current_features
+    memory = ReplayMemory(k_total=12, seed=0)
+    a, fa = make_env("a", 60, 0)
+    memory.update("a", a, policy, features=fa)
+    stored = [int(path.split("/")[1].split(".")[0]) for path in memory.anchor_paths("a")]
+    assert [p for p, _ in memory.pairs("a")] == stored  # anchor_paths follows the pairs
+    then = fa[stored]
+    now = then.copy()
+    rng = np.random.default_rng(5)
+    moved = [1, 4, 7, 9, 10, 11]  # half of the twelve: the six that are kept
+    now[moved] = _unit(rng, len(moved), then.shape[1])
+    b, fb = make_env("b", 60, 1)
+    memory.update("b", b, policy, features=fb, current_features={"a": now})
+    assert memory.quotas == {"a": 6, "b": 6}
+    assert [p for p, _ in memory.pairs("a")] == [stored[i] for i in moved]
+    # without the current descriptors, or with the wrong rows, the update refuses and changes nothing
+    c, fc = make_env("c", 60, 2)
+    for current, match in ((None, r"missing \['a', 'b'\]"), ({"a": now[:6], "b": fb[:6], "z": fb[:6]}, "unknown"),
+                           ({"a": now, "b": fb[:6]}, "must have shape \\(6, d\\)")):
+        with pytest.raises(LifelongPRError, match=match):
+            memory.update("c", c, policy, features=fc, current_features=current)
+        assert memory.environments() == ["a", "b"] and memory.quotas == {"a": 6, "b": 6}
+    with pytest.raises(LifelongPRError, match="current descriptors"):
+        policy.keep(np.zeros((4, 2)), fa[:4], 2, rng)
+
+
+def test_a_run_measures_the_forgetting_of_the_memory_as_it_keeps_it(tiny_synth, tmp_path, monkeypatch):
+    from lifelongpr.engine import describe as describe_module
+    from lifelongpr.memory import buffer
+
+    seen = []
+    real_update = buffer.ReplayMemory.update
+    readers = []
+
+    def recording_update(self, env, tuples, policy, features=None, rng=None, current_features=None):
+        seen.append((env, {k: np.asarray(v).shape for k, v in (current_features or {}).items()},
+                     {k: len(self.pairs(k)) for k in self.environments()}))
+        return real_update(self, env, tuples, policy, features=features, rng=rng, current_features=current_features)
+
+    real_compute = describe_module.compute_descriptors
+
+    def recording_compute(model, paths, *args, reader=None, **kwargs):
+        readers.append(type(reader).__name__ if reader is not None else None)
+        return real_compute(model, paths, *args, reader=reader, **kwargs)
+
+    monkeypatch.setattr(buffer.ReplayMemory, "update", recording_update)
+    monkeypatch.setattr(describe_module, "compute_descriptors", recording_compute)
+    out = tmp_path / "plus"
+    extra = ["method.prompt_epochs=1", "method.backbone_epochs=1", "memory.forget=forgetting",
+             "method.replay_storage=int8"]
+    assert main(run_arguments(tiny_synth, "lifelongpr-plus", out, extra=extra) + ["--quiet"]) == 0
+    results = json.loads((out / "results.json").read_text())
+    assert results["status"] == "finished" and results["config"]["memory"]["forget"] == "forgetting"
+    # the first update has no old environment; every later one gets each stored one's anchors
+    assert seen[0][1] == {}
+    for env, shapes, pairs in seen[1:]:
+        assert set(shapes) == set(pairs) and all(shapes[k][0] == pairs[k] for k in pairs)
+    assert len(seen) >= 2
+    # the stored anchors were described as the int8 memory gives them back
+    assert "StoredReader" in readers
