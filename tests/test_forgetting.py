@@ -87,27 +87,56 @@ def test_the_memory_keeps_the_anchors_the_current_model_forgot_most():
         with pytest.raises(LifelongPRError, match=match):
             memory.update("c", c, policy, features=fc, current_features=current)
         assert memory.environments() == ["a", "b"] and memory.quotas == {"a": 6, "b": 6}
+    # rows that would only fail where the score is computed are refused before anything changes
+    warnings = list(memory.warnings)
+    bad = {"a": np.full((6, fa.shape[1]), np.nan), "b": fb[:6]}
+    with pytest.raises(LifelongPRError, match="NaN, infinite or all-zero"):
+        memory.update("c", c, policy, features=fc, current_features=bad)
+    assert memory.warnings == warnings and memory.environments() == ["a", "b"]
     with pytest.raises(LifelongPRError, match="current descriptors"):
         policy.keep(np.zeros((4, 2)), fa[:4], 2, rng)
 
 
+def test_the_reference_can_be_replaced_by_the_stored_forms_descriptors():
+    policy = SelectionPolicy(select="random", forget="forgetting", infoq=False)
+    memory = ReplayMemory(k_total=6, seed=0)
+    a, fa = make_env("a", 40, 0)
+    memory.update("a", a, policy, features=fa)
+    stored = [int(path.split("/")[1].split(".")[0]) for path in memory.anchor_paths("a")]
+    reference = _unit(np.random.default_rng(2), 6, fa.shape[1])
+    memory.replace_anchor_features("a", reference)
+    # the new reference is what forgetting is measured from: `now` equal to it forgets nothing,
+    # so the tie keeps the first three stored anchors
+    b, fb = make_env("b", 40, 1)
+    memory.update("b", b, policy, features=fb, current_features={"a": reference})
+    assert [p for p, _ in memory.pairs("a")] == stored[:3]
+    for bad in (reference[:2], np.zeros((3, fa.shape[1]))):
+        with pytest.raises(LifelongPRError, match="one row per stored anchor"):
+            memory.replace_anchor_features("a", bad)
+    with pytest.raises(LifelongPRError, match="unknown environment"):
+        memory.replace_anchor_features("z", reference)
+
+
 def test_a_run_measures_the_forgetting_of_the_memory_as_it_keeps_it(tiny_synth, tmp_path, monkeypatch):
+    from lifelongpr.data.loader import StoredReader
     from lifelongpr.engine import describe as describe_module
     from lifelongpr.memory import buffer
 
-    seen = []
+    updates, stored_reads = [], []
     real_update = buffer.ReplayMemory.update
-    readers = []
-
-    def recording_update(self, env, tuples, policy, features=None, rng=None, current_features=None):
-        seen.append((env, {k: np.asarray(v).shape for k, v in (current_features or {}).items()},
-                     {k: len(self.pairs(k)) for k in self.environments()}))
-        return real_update(self, env, tuples, policy, features=features, rng=rng, current_features=current_features)
-
     real_compute = describe_module.compute_descriptors
 
+    def recording_update(self, env, tuples, policy, features=None, rng=None, current_features=None):
+        before = {k: (self.anchor_paths(k), len(self.pairs(k))) for k in self.environments()}
+        quotas = real_update(self, env, tuples, policy, features=features, rng=rng,
+                             current_features=current_features)
+        updates.append((env, before, {k: np.asarray(v).shape for k, v in (current_features or {}).items()},
+                        dict(quotas), self.anchor_paths(env)))
+        return quotas
+
     def recording_compute(model, paths, *args, reader=None, **kwargs):
-        readers.append(type(reader).__name__ if reader is not None else None)
+        if isinstance(reader, StoredReader):
+            stored_reads.append((list(paths), reader.storage))
         return real_compute(model, paths, *args, reader=reader, **kwargs)
 
     monkeypatch.setattr(buffer.ReplayMemory, "update", recording_update)
@@ -118,10 +147,15 @@ def test_a_run_measures_the_forgetting_of_the_memory_as_it_keeps_it(tiny_synth, 
     assert main(run_arguments(tiny_synth, "lifelongpr-plus", out, extra=extra) + ["--quiet"]) == 0
     results = json.loads((out / "results.json").read_text())
     assert results["status"] == "finished" and results["config"]["memory"]["forget"] == "forgetting"
-    # the first update has no old environment; every later one gets each stored one's anchors
-    assert seen[0][1] == {}
-    for env, shapes, pairs in seen[1:]:
-        assert set(shapes) == set(pairs) and all(shapes[k][0] == pairs[k] for k in pairs)
-    assert len(seen) >= 2
-    # the stored anchors were described as the int8 memory gives them back
-    assert "StoredReader" in readers
+    assert len(updates) >= 2 and updates[0][2] == {}  # the first update has no old environment
+    shrunk = False
+    for env, before, shapes, quotas, _ in updates[1:]:
+        # every stored environment's anchors, one row each, described as the int8 memory keeps them
+        assert set(shapes) == set(before) and all(shapes[k][0] == before[k][1] for k in before)
+        for k, (paths, pairs) in before.items():
+            assert (paths, "int8") in stored_reads
+            shrunk |= quotas[k] < pairs
+    assert shrunk  # at least one update had to choose what to forget
+    # each new environment's reference was taken from its stored form as well
+    for env, _, _, _, chosen in updates:
+        assert (chosen, "int8") in stored_reads

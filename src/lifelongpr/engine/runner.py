@@ -412,6 +412,11 @@ class LifelongRun:
                 if self.dist.is_main:  # replay selection and InfoQ: rank 0, then broadcast
                     memory.update(env.name, tuples, policy, features=features, rng=rng,
                                   current_features=current)
+                    if policy.needs_current_features and env.name in memory.environments():
+                        # forgetting is measured from the stored form, as it will be measured
+                        # later: an int8 cloud's own descriptor, not its file's
+                        memory.replace_anchor_features(env.name, self._memory_features(
+                            model, describe_stored, memory.anchor_paths(env.name)))
                 if self.dist.active:
                     memory.load_state_dict(self.dist.broadcast_object(memory.state_dict()))
                 memory_seconds = time.perf_counter() - mem_started

@@ -287,8 +287,26 @@ class ReplayMemory:
             if f.ndim != 2 or f.shape[0] != len(e.pairs):
                 raise LifelongPRError(f"replay memory: current features of {name!r} must have shape "
                                       f"({len(e.pairs)}, d), one row per stored anchor, got {f.shape}")
+            # checked here, before anything changes, not only where the score is computed
+            if not np.isfinite(f).all() or (np.abs(f).sum(axis=1) == 0).any():
+                raise LifelongPRError(f"replay memory: current features of {name!r} contain NaN, infinite "
+                                      "or all-zero rows")
             checked[name] = f
         return checked
+
+    def replace_anchor_features(self, env: str, features) -> None:
+        """Replace the stored anchors' features of ``env`` (rows in the order of
+        :meth:`anchor_paths`): the reference that measured forgetting compares against, taken
+        from the clouds as the memory keeps them rather than from the files."""
+        if env not in self._envs:
+            raise LifelongPRError(f"replay memory: unknown environment {env!r}; stored: {self._order}")
+        e = self._envs[env]
+        f = np.asarray(features, dtype=np.float64)
+        if f.ndim != 2 or f.shape[0] != len(e.pairs) or not np.isfinite(f).all() or (
+                np.abs(f).sum(axis=1) == 0).any():
+            raise LifelongPRError(f"replay memory: features of {env!r} must be a finite ({len(e.pairs)}, d) "
+                                  f"array without all-zero rows, one row per stored anchor, got shape {f.shape}")
+        e.anchor_features = f.copy()
 
     @staticmethod
     def _shrink(e: _Env, keep: np.ndarray) -> None:

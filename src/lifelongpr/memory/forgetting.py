@@ -9,7 +9,8 @@ Relations, because a later stage may turn or stretch the whole descriptor space 
 any place (InCloud's structure-aware distillation, which every replay method here uses, preserves
 exactly these relations and leaves the absolute descriptors free): a per-descriptor drift
 ``1 - cos(now_i, then_i)`` would rank such a global change as forgetting. The score is 0 for a set
-of one sample, which has no relation to lose.
+of one sample, which has no relation to lose; two samples share their one relation, so they
+score alike and the earlier one is kept.
 
 ``keep_most_forgotten`` keeps the samples with the highest score: replaying what the model is
 losing is the hypothesis (as in maximally interfered retrieval, Aljundi et al. 2019) that
