@@ -173,3 +173,32 @@ def test_one_stage_trains_two_parameter_groups():
     assert [g["lr"] for g in groups] == [1e-3, 2e-4]
     assert {id(p) for p in groups[0]["params"]} == prompt_ids
     assert {id(p) for p in groups[1]["params"]} == {id(p) for p in model.backbone.parameters()}
+
+
+@pytest.mark.parametrize("strategy", ["one-stage", "prompt-only"])
+def test_every_training_strategy_runs_end_to_end(tiny_two_env, tmp_path, strategy):
+    # Table 5's rows other than two-stage: the one-stage phase has a rate per parameter group,
+    # which the configuration checks once refused as "not a number" before any training
+    import json
+
+    from conftest import run_arguments
+
+    from lifelongpr.cli import main
+
+    out = tmp_path / strategy
+    extra = [f"method.training_strategy={strategy}", "method.epochs=1", "method.prompt_epochs=1"]
+    assert main(run_arguments(tiny_two_env, "lifelongpr", out, extra=extra) + ["--quiet"]) == 0
+    results = json.loads((out / "results.json").read_text())
+    assert results["status"] == "finished"
+    later = [phase["name"] for phase in results["plan"]["stages"][1]["phases"]]
+    assert later == (["joint"] if strategy == "one-stage" else ["prompt"])
+
+
+def test_a_bad_group_rate_is_named_before_the_run():
+    from lifelongpr.engine.run_checks import check_schedule
+
+    strategy = LifelongPR({"training_strategy": "one-stage"}, TrainConfig())
+    check_schedule(strategy, 2)  # the shipped one-stage schedule passes
+    strategy.params.backbone_lr = float("nan")
+    with pytest.raises(ConfigError, match="stage 2, phase 'joint'.*one per parameter group"):
+        check_schedule(strategy, 2)

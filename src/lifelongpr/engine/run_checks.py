@@ -43,8 +43,12 @@ def check_schedule(strategy, stages: int) -> None:
             where = f"schedule of stage {stage + 1}, phase {phase.name!r}"
             if not isinstance(phase.epochs, int) or phase.epochs < 1:
                 raise ConfigError(f"{where}: epochs must be a positive integer, got {phase.epochs!r}")
-            if not math.isfinite(phase.lr) or phase.lr <= 0:
-                raise ConfigError(f"{where}: the learning rate must be a positive number, got {phase.lr!r}")
+            # one rate, or one per parameter group (LifelongPR's one-stage: prompt and backbone)
+            rates = phase.lr.values() if isinstance(phase.lr, dict) else [phase.lr]
+            if not rates or any(isinstance(r, bool) or not isinstance(r, (int, float)) or not math.isfinite(r)
+                                or r <= 0 for r in rates):
+                raise ConfigError(f"{where}: the learning rate must be a positive number (or one per "
+                                  f"parameter group), got {phase.lr!r}")
             if not math.isfinite(phase.weight_decay) or phase.weight_decay < 0:
                 raise ConfigError(f"{where}: weight decay must be >= 0, got {phase.weight_decay!r}")
             if not math.isfinite(phase.lr_gamma) or phase.lr_gamma <= 0:
