@@ -403,10 +403,10 @@ class LifelongRun:
                 features = None
                 current = None
                 if self.dist.is_main and policy.needs_features:
-                    features = self._memory_features(model, describe, tuples)
+                    features = self._memory_features(describe, [t.path for t in tuples])
                 if self.dist.is_main and policy.needs_current_features:
                     # the stored anchors as this stage's model sees them: their forgetting
-                    current = {name: self._memory_features(model, describe_stored, memory.anchor_paths(name))
+                    current = {name: self._memory_features(describe_stored, memory.anchor_paths(name))
                                for name in memory.environments()}
                 rng = np.random.default_rng(derive_seed(cfg.seed, stage, 104729))
                 if self.dist.is_main:  # replay selection and InfoQ: rank 0, then broadcast
@@ -416,7 +416,7 @@ class LifelongRun:
                         # forgetting is measured from the stored form, as it will be measured
                         # later: an int8 cloud's own descriptor, not its file's
                         memory.replace_anchor_features(env.name, self._memory_features(
-                            model, describe_stored, memory.anchor_paths(env.name)))
+                            describe_stored, memory.anchor_paths(env.name)))
                 if self.dist.active:
                     memory.load_state_dict(self.dist.broadcast_object(memory.state_dict()))
                 memory_seconds = time.perf_counter() - mem_started
@@ -602,10 +602,10 @@ class LifelongRun:
     def _prompt_cfg(self) -> dict:
         return self.strategy.prompt_settings()
 
-    def _memory_features(self, model, describe, clouds) -> np.ndarray:
-        """The current model's L2-normalised descriptors of ``clouds`` (training tuples, or
-        paths of stored clouds)."""
-        paths = [c if isinstance(c, str) else c.path for c in clouds]
+    @staticmethod
+    def _memory_features(describe, paths) -> np.ndarray:
+        """The current model's L2-normalised descriptors of the clouds at ``paths``, by
+        ``describe`` (the files, or the clouds as the memory keeps them)."""
         features = describe(paths, "memory features").astype(np.float64)
         norms = np.linalg.norm(features, axis=1, keepdims=True)
         return features / np.maximum(norms, 1e-12)

@@ -101,6 +101,18 @@ def _index_array(value, n: int, what: str, i: int) -> np.ndarray:
     return a
 
 
+def _anchor_rows(features, pairs: int, what: str) -> np.ndarray:
+    """``features`` checked as one finite, non-zero descriptor row per stored anchor."""
+    f = np.asarray(features, dtype=np.float64)
+    if f.ndim != 2 or f.shape[0] != pairs:
+        raise LifelongPRError(f"replay memory: {what} must have shape ({pairs}, d), one row per stored "
+                              f"anchor, got {f.shape}")
+    if not np.isfinite(f).all() or (np.abs(f).sum(axis=1) == 0).any():
+        raise LifelongPRError(f"replay memory: {what} contain NaN, infinite or all-zero rows (one row per "
+                              "stored anchor, a descriptor each)")
+    return f
+
+
 class ReplayMemory:
     """Place-pair replay memory with per-environment quotas summing to ``k_total``."""
 
@@ -129,17 +141,18 @@ class ReplayMemory:
     def __len__(self) -> int:
         return sum(len(e.pairs) for e in self._envs.values())
 
-    def pairs(self, env: str) -> list[tuple[int, int]]:
+    def _stored(self, env: str) -> _Env:
         if env not in self._envs:
             raise LifelongPRError(f"replay memory: unknown environment {env!r}; stored: {self._order}")
-        return [(int(a), int(p)) for a, p in self._envs[env].pairs]
+        return self._envs[env]
+
+    def pairs(self, env: str) -> list[tuple[int, int]]:
+        return [(int(a), int(p)) for a, p in self._stored(env).pairs]
 
     def anchor_paths(self, env: str) -> list[str]:
         """The stored anchors' cloud paths of ``env``, in the order of its pairs (the rows
         ``update``'s ``current_features`` gives for it)."""
-        if env not in self._envs:
-            raise LifelongPRError(f"replay memory: unknown environment {env!r}; stored: {self._order}")
-        e = self._envs[env]
+        e = self._stored(env)
         return [e.clouds[a].path for a, _ in e.pairs]
 
     def _warn(self, message: str) -> None:
@@ -283,30 +296,16 @@ class ReplayMemory:
             if e.anchor_features is None:
                 raise LifelongPRError(f"replay memory: environment {name!r} was added without features; "
                                       "its forgetting cannot be measured")
-            f = np.asarray(current_features[name], dtype=np.float64)
-            if f.ndim != 2 or f.shape[0] != len(e.pairs):
-                raise LifelongPRError(f"replay memory: current features of {name!r} must have shape "
-                                      f"({len(e.pairs)}, d), one row per stored anchor, got {f.shape}")
             # checked here, before anything changes, not only where the score is computed
-            if not np.isfinite(f).all() or (np.abs(f).sum(axis=1) == 0).any():
-                raise LifelongPRError(f"replay memory: current features of {name!r} contain NaN, infinite "
-                                      "or all-zero rows")
-            checked[name] = f
+            checked[name] = _anchor_rows(current_features[name], len(e.pairs), f"current features of {name!r}")
         return checked
 
     def replace_anchor_features(self, env: str, features) -> None:
         """Replace the stored anchors' features of ``env`` (rows in the order of
         :meth:`anchor_paths`): the reference that measured forgetting compares against, taken
         from the clouds as the memory keeps them rather than from the files."""
-        if env not in self._envs:
-            raise LifelongPRError(f"replay memory: unknown environment {env!r}; stored: {self._order}")
-        e = self._envs[env]
-        f = np.asarray(features, dtype=np.float64)
-        if f.ndim != 2 or f.shape[0] != len(e.pairs) or not np.isfinite(f).all() or (
-                np.abs(f).sum(axis=1) == 0).any():
-            raise LifelongPRError(f"replay memory: features of {env!r} must be a finite ({len(e.pairs)}, d) "
-                                  f"array without all-zero rows, one row per stored anchor, got shape {f.shape}")
-        e.anchor_features = f.copy()
+        e = self._stored(env)
+        e.anchor_features = _anchor_rows(features, len(e.pairs), f"features of {env!r}").copy()
 
     @staticmethod
     def _shrink(e: _Env, keep: np.ndarray) -> None:
