@@ -61,15 +61,22 @@ other_bases() {
 # ablations, plus.sh): the seed's first row looks for a plain first stage this machine already
 # has (the head-to-head's of its seed, then the other sequence's; with none it trains its own);
 # every later row takes the first row's (the base it recorded, else its own stage_0.pt, the same
-# model). Never a head-to-head base found later: one trained on another machine kind is another
-# model, and it would split the seed's rows across two first stages.
+# model), and where neither file is left (the first row finished on another disk: committed runs
+# keep no checkpoint), the stage_0.pt of another row of the seed in the same folder, so that the
+# rows still to run on a new machine share the first stage the first of them trains instead of
+# each training its own. Never a head-to-head base found later: one trained on another machine
+# kind is another model, and it would split the seed's rows across two first stages.
 #   row_bases FIRST_RUN RUN H2H_DIR PROTOCOL SEED   prints the candidate paths, one a line
 row_bases() {
+  local sibling
   if [ "$2" = "$1" ]; then
     plain_bases "$3/$4" "$5"
     other_bases "$3" "$4" "$5"
   else
     recorded_base "$1"
     echo "$1/stage_0.pt"
+    for sibling in "$(dirname "$1")"/*-seed"$5"/stage_0.pt; do
+      [ "$(dirname "$sibling")" = "$2" ] || [ ! -f "$sibling" ] || echo "$sibling"
+    done
   fi
 }

@@ -343,6 +343,39 @@ def test_every_ablation_row_of_a_seed_takes_the_first_stage_row_a_recorded(tmp_p
     assert all(f"--set base_model={first / 'stage_0.pt'}" in c for c in later), later
 
 
+def test_later_rows_fall_back_to_a_sibling_rows_base_when_the_first_rows_is_gone(tmp_path):
+    # a new disk: row (a) finished elsewhere (its config.json names a base this machine lacks, and
+    # it kept no stage_0.pt); row (f) has since trained the seed's first stage here
+    out = tmp_path / "abl"
+    first, trained, run = (out / f"{row}-seed1" for row in ("a-random-random", "f-full", "strategy-one-stage"))
+    first.mkdir(parents=True)
+    (first / "config.json").write_text(json.dumps({"config": {"base_model": str(tmp_path / "gone" / "stage_0.pt")}}))
+    for other in ("b-random-greedy-seed1", "f-full-seed10", "f-full-seed2"):  # no base, other seeds
+        (out / other).mkdir()
+    (out / "f-full-seed10" / "stage_0.pt").write_bytes(b"x")
+    (out / "f-full-seed2" / "stage_0.pt").write_bytes(b"x")
+
+    def candidates(row_run: Path) -> list[str]:
+        bindir = tmp_path / "bin"
+        bindir.mkdir(exist_ok=True)
+        if not (bindir / "python").exists():
+            (bindir / "python").symlink_to(sys.executable)
+        return subprocess.run(
+            ["bash", "-c", f'. "{SCRIPT}"; row_bases "$@"', "bash", str(first), str(row_run), str(tmp_path / "h2h"),
+             "synth-seq2", "1"],
+            check=True, capture_output=True, text=True,
+            env={**os.environ, "PATH": f"{bindir}{os.pathsep}{os.environ['PATH']}"}).stdout.split()
+
+    assert _shared(run, *map(Path, candidates(run))) == []  # nothing of seed 1 yet: it trains its own
+    trained.mkdir()
+    (trained / "stage_0.pt").write_bytes(b"x")
+    assert _shared(run, *map(Path, candidates(run))) == ["--set", f"base_model={trained / 'stage_0.pt'}"]
+    # a row never offers itself, and row (a)'s own file, where it exists, comes before any sibling's
+    assert str(trained / "stage_0.pt") not in candidates(trained)
+    (first / "stage_0.pt").write_bytes(b"x")
+    assert _shared(run, *map(Path, candidates(run))) == ["--set", f"base_model={first / 'stage_0.pt'}"]
+
+
 def test_plus_runs_the_faithful_method_from_its_rows_base_and_reports_it_with_the_baselines(tmp_path):
     out, h2h = tmp_path / "plus", tmp_path / "h2h"
     for method in ("ft", "incloud", "lifelongpr"):  # the head-to-head's finished runs of seed 0
