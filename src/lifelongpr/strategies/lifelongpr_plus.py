@@ -95,8 +95,6 @@ class LifelongPRPlus(LifelongPR):
             stats["infonce"] = float(nce.detach())
         return loss, stats
 
-
-
     # ---- the prompt pool -------------------------------------------------------------------
 
     def prompt_settings(self) -> dict:
