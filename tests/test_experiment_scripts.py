@@ -13,16 +13,20 @@ import pytest
 SCRIPT = Path(__file__).resolve().parents[1] / "experiments" / "base_model.sh"
 
 
-def _shared(run: Path, *bases: Path) -> list[str]:
-    # the helper calls `python`: the interpreter running the tests stands in for it
-    bindir = run.parent / "bin"
+def _python_env(where: Path) -> dict:
+    # the helpers call `python`: the interpreter running the tests stands in for it
+    bindir = where / "bin"
     bindir.mkdir(exist_ok=True)
     if not (bindir / "python").exists():
         (bindir / "python").symlink_to(sys.executable)
+    return {**os.environ, "PATH": f"{bindir}{os.pathsep}{os.environ['PATH']}"}
+
+
+def _shared(run: Path, *bases: Path) -> list[str]:
     out = subprocess.run(
         ["bash", "-c", f'. "{SCRIPT}"; shared_base "$@"; printf "%s\\n" "${{shared[@]}}"',
          "bash", str(run), *map(str, bases)],
-        check=True, capture_output=True, text=True, env={**os.environ, "PATH": f"{bindir}{os.pathsep}{os.environ['PATH']}"})
+        check=True, capture_output=True, text=True, env=_python_env(run.parent))
     return [line for line in out.stdout.splitlines() if line]
 
 
@@ -356,15 +360,10 @@ def test_later_rows_fall_back_to_a_sibling_rows_base_when_the_first_rows_is_gone
     (out / "f-full-seed2" / "stage_0.pt").write_bytes(b"x")
 
     def candidates(row_run: Path) -> list[str]:
-        bindir = tmp_path / "bin"
-        bindir.mkdir(exist_ok=True)
-        if not (bindir / "python").exists():
-            (bindir / "python").symlink_to(sys.executable)
         return subprocess.run(
             ["bash", "-c", f'. "{SCRIPT}"; row_bases "$@"', "bash", str(first), str(row_run), str(tmp_path / "h2h"),
              "synth-seq2", "1"],
-            check=True, capture_output=True, text=True,
-            env={**os.environ, "PATH": f"{bindir}{os.pathsep}{os.environ['PATH']}"}).stdout.split()
+            check=True, capture_output=True, text=True, env=_python_env(tmp_path)).stdout.split()
 
     assert _shared(run, *map(Path, candidates(run))) == []  # nothing of seed 1 yet: it trains its own
     trained.mkdir()
