@@ -24,8 +24,16 @@ for protocol in $protocols; do
   for method in $methods; do
     for seed in $seeds; do
       wait_for_slot
-      run="$out/$protocol/$method-seed$seed"
-      shared=()
+      label=$method
+      shared=() settings=()
+      case $method in
+        # CCL's later stages at a third of the setting's rate (its first stage keeps the setting's):
+        # at train.lr_scale 10 its loss turned non-finite (synth-seq1 seed 1, in the first epoch of
+        # its second stage), and the rule fixed before its runs steps a diverging method down
+        # 10 -> 3 -> 1, for every seed alike, named in its label (docs/results.md)
+        ccl) label=ccl-lr3; settings=(--set train.lr_scale=3 --set name=ccl-lr3) ;;
+      esac
+      run="$out/$protocol/$label-seed$seed"
       case $method in
         incloud|joint|lifelongpr)
           bases=()
@@ -34,7 +42,7 @@ for protocol in $protocols; do
       esac
       start_job lifelongpr run --protocol "data/$protocol/protocol.yaml" --method "$method" --backbone minkloc3d \
         --config configs/experiments/small.yaml --seed "$seed" --quiet \
-        --out "$run" "${shared[@]}"
+        --out "$run" "${shared[@]}" "${settings[@]}"
     done
   done
 done
