@@ -134,6 +134,34 @@ def test_config_json_names_the_data_relative_to_the_working_directory(protocol, 
     assert (Path.cwd() / written["source"]).resolve() == two.resolve()
 
 
+CCL_FAST = ["method.negatives_first=16", "method.negatives_later=8", "method.first_epochs=2",
+            "method.first_milestones=[1]", "method.epochs=2", "method.milestones=[1]"]
+
+
+def test_ccl_resumed_at_a_stage_boundary_ends_as_an_uninterrupted_run(protocol, tmp_path, monkeypatch):
+    """The checkpoint written as a stage ends holds that stage's key encoder and bank (one key per
+    sample of the finished environment): the next stage builds its own from the model, resumed or
+    not, rather than taking up the old environment's keys."""
+    from conftest import stop_run_after_saves
+
+    two = _two_env_protocol(protocol, tmp_path)
+    reference = tmp_path / "reference"
+    assert main(_run_args(two, "ccl", reference, CCL_FAST)) == 0
+    out = tmp_path / "stopped"
+    stop_run_after_saves(monkeypatch, 3)  # epochs 1 and 2 of the first stage, then its end
+    assert main(_run_args(two, "ccl", out, CCL_FAST)) == 128 + signal.SIGTERM
+    monkeypatch.undo()
+    state = load_checkpoint(out / "checkpoint.pt")
+    assert state["stage"] == 1 and state["phase_state"] is None
+    assert state["strategy"]["keys_stage"] == 0
+    assert main(_run_args(two, "ccl", out, CCL_FAST)) == 0
+    resumed = json.loads((out / "results.json").read_text())["recall_matrix"]
+    assert resumed == json.loads((reference / "results.json").read_text())["recall_matrix"]
+    final = torch.load(out / "model.pt", weights_only=True)["state"]
+    expected = torch.load(reference / "model.pt", weights_only=True)["state"]
+    assert final.keys() == expected.keys() and all(torch.equal(final[k], expected[k]) for k in expected)
+
+
 def test_resume_refuses_another_configuration(protocol, tmp_path, capsys):
     two = _two_env_protocol(protocol, tmp_path)
     out = tmp_path / "run"

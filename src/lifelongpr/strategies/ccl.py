@@ -90,6 +90,9 @@ class CCL(Strategy):
         # the head as the stage started (the teacher's), kept so a resumed stage rebuilds the same teacher
         self._teacher_head: dict | None = None
         self._teacher_stage = -1
+        # the stage the key encoder and bank were built in: a checkpoint written at a stage's end
+        # holds the finished stage's, which the next stage must not take up (it builds its own)
+        self._keys_stage = -1
         for stage in (0, 1):
             self.phases(stage)
 
@@ -126,6 +129,8 @@ class CCL(Strategy):
         if self._teacher_head is not None:
             state["teacher_head"] = self._teacher_head
             state["teacher_stage"] = self._teacher_stage
+        if self.key_encoder is not None:
+            state["keys_stage"] = self._keys_stage
         return state
 
     def load_state_dict(self, state: dict) -> None:
@@ -164,7 +169,9 @@ class CCL(Strategy):
         self._num_new = int(training_set.offsets[first_replay])
         self.bank = KeyBank(self._num_new, dim=self.params.projection_dim,
                             generator=torch.Generator().manual_seed(ctx.stage)).to(ctx.device)
-        if "key_encoder" in self._loaded and "bank" in self._loaded:
+        self._keys_stage = ctx.stage
+        if ("key_encoder" in self._loaded and "bank" in self._loaded
+                and self._loaded.get("keys_stage") == ctx.stage):  # resumed inside this stage
             self.key_encoder.load_state_dict(self._loaded["key_encoder"])
             self.bank.load_state_dict(self._loaded["bank"])
             self._loaded = {}
