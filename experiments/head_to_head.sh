@@ -27,11 +27,11 @@ for protocol in $protocols; do
       label=$method
       shared=() settings=()
       case $method in
-        # CCL's later stages at a third of the setting's rate (its first stage keeps the setting's):
-        # at train.lr_scale 10 its loss turned non-finite (synth-seq1 seed 1, in the first epoch of
-        # its second stage), and the rule fixed before its runs steps a diverging method down
-        # 10 -> 3 -> 1, for every seed alike, named in its label (docs/results.md)
-        ccl) label=ccl-lr3; settings=(--set train.lr_scale=3 --set name=ccl-lr3) ;;
+        # CCL's later stages at its release's own rate (its first stage keeps the setting's): its
+        # loss turned non-finite at train.lr_scale 10 (synth-seq1 seed 1, in its second stage) and
+        # at 3 (the same seed, in its third), and the rule fixed before its runs steps a diverging
+        # method down 10 -> 3 -> 1, for every seed alike, named in its label (docs/results.md)
+        ccl) label=ccl-lr1; settings=(--set train.lr_scale=1 --set name=ccl-lr1) ;;
       esac
       run="$out/$protocol/$label-seed$seed"
       case $method in

@@ -177,19 +177,19 @@ def test_jobs_run_the_batch_two_at_a_time_with_bases_shared_and_the_report_last(
 
 
 def test_ccl_rows_run_their_later_stages_at_the_stepped_down_rate_under_their_own_label(tmp_path):
-    # its loss turned non-finite at the setting's train.lr_scale 10: every CCL run of the batch
-    # takes 3, and its folder and label say so, so that no run of the other rate is resumed or
-    # reported as the same row
+    # its loss turned non-finite at the setting's train.lr_scale 10, then at 3: every CCL run of
+    # the batch takes 1, and its folder and label say so, so that no run of another rate is
+    # resumed or reported as the same row
     out = tmp_path / "h2h"
     done, calls = _batch(tmp_path, "head_to_head.sh", [str(out), "0 1", "synth-seq1", "ft ccl"])
     assert done.returncode == 0, done.stderr
     runs = {c.split()[1]: c for c in calls if c.startswith("run ")}
     seq = out / "synth-seq1"
-    assert sorted(runs) == sorted(str(seq / f"{row}-seed{s}") for row in ("ft", "ccl-lr3") for s in (0, 1))
+    assert sorted(runs) == sorted(str(seq / f"{row}-seed{s}") for row in ("ft", "ccl-lr1") for s in (0, 1))
     for seed in (0, 1):
-        line = runs[str(seq / f"ccl-lr3-seed{seed}")]
+        line = runs[str(seq / f"ccl-lr1-seed{seed}")]
         assert "--method ccl " in line
-        assert "--set train.lr_scale=3 --set name=ccl-lr3" in line
+        assert "--set train.lr_scale=1 --set name=ccl-lr1" in line
         assert "base_model" not in line  # its first stage is its own (contrastive)
         assert "lr_scale" not in runs[str(seq / f"ft-seed{seed}")]
 
