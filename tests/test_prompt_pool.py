@@ -51,6 +51,23 @@ def test_signature_is_per_cloud_and_ignores_point_order():
         cloud_signature(torch.zeros(4, 3))
 
 
+def test_signature_and_routing_stay_fp32_under_bf16_autocast():
+    """A bf16 evaluation (``train.precision: bf16``, the default on a GPU) routes under autocast:
+    the signature must come out as the fp32 keys were made."""
+    clouds = torch.cat([_plane(3, 0), _blob(2, 1)])
+    plain = cloud_signature(clouds)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        cast = cloud_signature(clouds)
+        pool = _pool()
+        pool.add_entry("road", with_prompt=False)
+        pool.add_entry("blob")
+        pool.set_key("road", cloud_signature(_plane(8, 5)))
+        pool.set_key("blob", cloud_signature(_blob(8, 6)))
+        routes = pool.route(clouds)
+    assert cast.dtype == torch.float32 and torch.equal(cast, plain)
+    assert routes.tolist() == [0, 0, 0, 1, 1]
+
+
 def test_entries_start_neutral_and_each_cloud_uses_its_own():
     torch.manual_seed(0)
     pool = _pool()

@@ -15,6 +15,8 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from ..engine.devices import no_autocast
+
 QUANTILES = (0.1, 0.25, 0.5, 0.75, 0.9)
 # Occupancy grids over the normalised submap's [-1, 1] extent (REFERENCE.md section 1: submaps are
 # centred and scaled into it): cells per side of the 2-D (x, y) and 3-D grids.
@@ -56,7 +58,13 @@ def cloud_signature(clouds: torch.Tensor) -> torch.Tensor:
         raise ValueError(f"cloud_signature: expected clouds of shape (B, N, 3), got {shape}")
     if clouds.shape[1] < 2:
         raise ValueError(f"cloud_signature: a cloud needs at least 2 points, got {clouds.shape[1]}")
-    points = clouds.detach().float()
+    # in fp32 whatever the run's precision: the keys were computed so, and the eigenvalue solver
+    # takes no bf16 (an evaluation under bf16 autocast routes through here)
+    with no_autocast(clouds.device):
+        return _signature(clouds.detach().float())
+
+
+def _signature(points: torch.Tensor) -> torch.Tensor:
     q = torch.tensor(QUANTILES, dtype=points.dtype, device=points.device)
     horizontal = points[..., :2].norm(dim=-1)
     parts = [torch.quantile(horizontal, q, dim=1).T, torch.quantile(points[..., 2], q, dim=1).T,
