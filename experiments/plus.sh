@@ -19,8 +19,8 @@ h2h=${H2H:-results/head_to_head}
 settings() {  # the --set overrides of a row, on top of the shipped lifelongpr-plus settings
   case $1 in
     lifelongpr) ;;                                               # the faithful method (--method lifelongpr)
-    plus) ;;                                                     # int8 replay: 3.99x the pairs
-    plus-float16) echo "method.replay_storage=float16" ;;        # 2x the pairs
+    plus) ;;                                                     # int8 replay: 3.75x the pairs
+    plus-float16) echo "method.replay_storage=float16" ;;        # 1.96x the pairs
     plus-float32) echo "method.replay_storage=float32" ;;        # the faithful memory (a check)
     plus-teacher-prompt) echo "method.teacher_prompt=true" ;;
     # a prompt module per environment, routed by keys, the teacher with each sample's own prompt

@@ -12,8 +12,9 @@ from conftest import run_arguments
 
 from lifelongpr.cli import main
 from lifelongpr.config import PACKAGE_CONFIG_DIR, TrainConfig
-from lifelongpr.data.cloud_storage import bytes_per_cloud, memory_bytes, pairs_in_budget, stored_cloud
-from lifelongpr.data.loader import TrainingSet, TrainingSource
+from lifelongpr.data.cloud_storage import (bytes_per_cloud, memory_bytes, pair_state_bytes, pairs_in_budget,
+                                           stored_cloud)
+from lifelongpr.data.loader import PairBatchSampler, TrainingSet, TrainingSource
 from lifelongpr.errors import ConfigError
 from lifelongpr.losses.pair_contrastive import pair_info_nce
 from lifelongpr.strategies import LifelongPRPlus, strategy_class
@@ -23,18 +24,25 @@ def _cloud(n=4096, seed=0):
     return torch.rand(n, 3, generator=torch.Generator().manual_seed(seed)) * 2 - 1
 
 
+PAIR_STATE = 8 * 256 + 2 * (16 + 8)  # the anchor's float64 descriptor, each cloud's position and time
+
+
 def test_bytes_of_each_storage_format():
     assert bytes_per_cloud("float32", 4096) == 4096 * 12
     assert bytes_per_cloud("float16", 4096) == 4096 * 6
     assert bytes_per_cloud("int8", 4096) == 4096 * 3 + 24  # the per-axis centre and half-range
-    budget = memory_bytes(256, "float32", 4096)
-    assert budget == 256 * 2 * 4096 * 12
-    assert pairs_in_budget(budget, "float32", 4096) == 256
-    assert pairs_in_budget(budget, "float16", 4096) == 512
-    assert pairs_in_budget(budget, "int8", 4096) == 1022
-    assert memory_bytes(1022, "int8", 4096) <= budget < memory_bytes(1023, "int8", 4096)
+    assert pair_state_bytes(256) == PAIR_STATE
+    budget = memory_bytes(256, "float32", 4096, 256)
+    assert budget == 256 * (2 * 4096 * 12 + PAIR_STATE)
+    assert pairs_in_budget(budget, "float32", 4096, 256) == 256
+    assert pairs_in_budget(budget, "float16", 4096, 256) == 501  # not 512: each pair's state counts
+    assert pairs_in_budget(budget, "int8", 4096, 256) == 961  # not 1022
+    assert memory_bytes(961, "int8", 4096, 256) <= budget < memory_bytes(962, "int8", 4096, 256)
+    assert pairs_in_budget(-5, "int8", 4096, 256) == 0
     with pytest.raises(ConfigError, match="float32, float16, int8"):
         bytes_per_cloud("bf16", 4096)
+    with pytest.raises(ConfigError, match="descriptor dimension"):
+        pair_state_bytes(0)
 
 
 def test_stored_clouds_come_back_within_the_formats_error():
@@ -97,13 +105,55 @@ def test_pair_info_nce_by_hand():
 
 def test_memory_layout_keeps_the_faithful_bytes():
     train = TrainConfig()
+    faithful_32 = 32 * (2 * 4096 * 12 + PAIR_STATE)
     plus = LifelongPRPlus({}, train)
-    assert plus.memory_layout(256) == (1022, "int8")
-    assert plus.memory_layout(32) == (127, "int8")
-    assert LifelongPRPlus({"replay_storage": "float32"}, train).memory_layout(32) == (32, "float32")
-    assert LifelongPRPlus({"replay_storage": "float16"}, train).memory_layout(32) == (64, "float16")
-    assert strategy_class("lifelongpr")({}, train).memory_layout(32) == (32, "float32")
-    assert LifelongPRPlus({"memory_budget_bytes": 2 * 12312}, train).memory_layout(32) == (1, "int8")
+    assert plus.memory_layout(256, 256, 4)[:2] == (961, "int8")
+    assert plus.memory_layout(32, 256, 4) == (120, "int8", 120 * (2 * (4096 * 3 + 24) + PAIR_STATE))
+    assert LifelongPRPlus({"replay_storage": "float32"}, train).memory_layout(32, 256, 4) == \
+        (32, "float32", faithful_32)
+    assert LifelongPRPlus({"replay_storage": "float16"}, train).memory_layout(32, 256, 4)[:2] == (62, "float16")
+    assert strategy_class("lifelongpr")({}, train).memory_layout(32, 256, 4) == (32, "float32", faithful_32)
+    one_pair = 2 * (4096 * 3 + 24) + PAIR_STATE
+    assert LifelongPRPlus({"memory_budget_bytes": one_pair}, train).memory_layout(32, 256, 4)[:2] == (1, "int8")
+    # a wider descriptor costs every pair more
+    assert plus.memory_layout(32, 1024, 4)[0] < 120
+    # the prompt pool's keys come out of the budget: the faithful float32 memory then holds a pair less
+    pool = LifelongPRPlus({"replay_storage": "float32", "prompt_pool": True}, train)
+    layout = pool.memory_layout(32, 256, 4)
+    assert layout.pairs == 31 and layout.bytes == 31 * (2 * 4096 * 12 + PAIR_STATE) + 4 * (2 * 4 * 26 + 1)
+    assert layout.bytes <= faithful_32
+    for storage in ("int8", "float16"):
+        for pool_on in (False, True):
+            layout = LifelongPRPlus({"replay_storage": storage, "prompt_pool": pool_on},
+                                    train).memory_layout(32, 256, 4)
+            assert layout.bytes <= faithful_32
+
+
+def test_a_budget_above_the_faithful_memory_is_flagged(caplog):
+    budget = 2 * (32 * (2 * 4096 * 12 + PAIR_STATE))
+    with caplog.at_level("WARNING"):
+        pairs = LifelongPRPlus({"memory_budget_bytes": budget}, TrainConfig()).memory_layout(32, 256, 4).pairs
+    assert pairs == 240 and "not at equal memory" in caplog.text
+
+
+def test_an_epoch_is_as_long_whatever_the_memory_holds():
+    """Training compute: a stage's epochs draw the same batches of the same size with 8 replayed
+    pairs (the faithful memory) or 30 (int8 in the same bytes)."""
+    def replay(pairs):
+        records = [_Record(i, f"r{i}") for i in range(2 * pairs)]
+        for i, record in enumerate(records):
+            record.positives, record.non_negatives = np.array([i ^ 1]), np.array([i, i ^ 1])
+        return TrainingSource("replay", records, is_replay=True)
+
+    many_new = [_Record(i, f"n{i}") for i in range(40)]
+    for i, record in enumerate(many_new):
+        record.positives, record.non_negatives = np.array([i ^ 1]), np.array([i, i ^ 1])
+    sizes = []
+    for pairs in (8, 30):
+        sampler = PairBatchSampler([TrainingSource("new", many_new), replay(pairs)], batch_size=8,
+                                   seed=0, replay_fraction=0.5)
+        sizes.append([len(batch) for batch in sampler])
+    assert sizes[0] == sizes[1] and len(sizes[0]) == 10  # 40 new clouds, 4 a batch
 
 
 @pytest.mark.parametrize("params, key", [
@@ -111,12 +161,13 @@ def test_memory_layout_keeps_the_faithful_bytes():
     ({"memory_budget_bytes": -1}, "method.memory_budget_bytes"),
     ({"replay_storage": "int4"}, "method.replay_storage"),
     ({"infonce_weight": -0.5}, "method.infonce_weight"),
+    ({"infonce_weight": float("inf")}, "method.infonce_weight"),
     ({"infonce_temperature": 0.0}, "method.infonce_temperature"),
     ({"infonce_wieght": 1.0}, "infonce_wieght"),
 ])
 def test_bad_settings_name_their_key(params, key):
     with pytest.raises(ConfigError, match=key):
-        LifelongPRPlus(params, TrainConfig()).memory_layout(32)
+        LifelongPRPlus(params, TrainConfig()).memory_layout(32, 256, 4)
 
 
 def test_shipped_settings_are_the_faithful_methods_plus_its_own():
@@ -145,15 +196,18 @@ def test_switched_off_it_is_the_faithful_method(tiny_two_env, tmp_path):
     assert _results(plus)["recall_matrix"] == _results(faithful)["recall_matrix"]
 
 
-def test_int8_memory_holds_four_times_the_pairs(tiny_two_env, tmp_path):
+def test_int8_memory_holds_more_pairs_in_the_same_bytes(tiny_two_env, tmp_path):
     out = tmp_path / "plus"
     assert main(run_arguments(tiny_two_env, "lifelongpr-plus", out,
-                              extra=SHORT + ["method.infonce_weight=0.5"]) + ["--quiet"]) == 0
+                              extra=SHORT + ["method.infonce_weight=0.5", "memory.k_total=4"])
+                + ["--quiet"]) == 0
     results = _results(out)
     memory = results["plan"]["memory"]
-    assert (memory["k_total"], memory["pairs"], memory["storage"]) == (8, 31, "int8")
-    assert memory["bytes"] <= memory_bytes(8, "float32", 4096)
+    assert (memory["k_total"], memory["pairs"], memory["storage"]) == (4, 15, "int8")
+    assert memory["bytes"] <= memory_bytes(4, "float32", 4096, 256)
     assert results["status"] == "finished"
+    # the memory did hold them (the first environment offers 16 pairs)
+    assert sum(results["stages"][0]["memory_quotas"].values()) == 15
     logged = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
     assert any("infonce" in row for row in logged if row.get("stage") == 1)
     assert not any("infonce" in row for row in logged if row.get("stage") == 0)  # the shared base

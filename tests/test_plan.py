@@ -53,6 +53,13 @@ def test_plan_variants(capsys):
     assert [(p["epochs"], p["lr"]) for s in small_ccl["stages"][:2] for p in s["phases"]] == [
         (100, pytest.approx(0.09)), (30, pytest.approx(0.3))]
     assert small["memory"]["k_total"] == 32
+    # the memory's bytes: each pair's float32 clouds and its state (the anchor's descriptor, ...)
+    assert (small["memory"]["pairs"], small["memory"]["bytes"]) == (32, 32 * (2 * 4096 * 12 + 8 * 256 + 48))
+    plus = _plan(capsys, "--protocol", "synth-seq1", "--method", "lifelongpr-plus", "--config", "small")
+    assert plus["memory"]["pairs"] == 120 and plus["memory"]["bytes"] <= small["memory"]["bytes"]
+    wide = _plan(capsys, "--protocol", "synth-seq1", "--method", "lifelongpr", "--backbone", "pointnetvlad",
+                 "--config", "small", "--set", "model.params.output_dim=512")
+    assert wide["memory"]["bytes"] == 32 * (2 * 4096 * 12 + 8 * 512 + 48)
 
 
 @pytest.mark.parametrize("argv, named", [

@@ -189,6 +189,23 @@ def pool_run(tiny_synth, tmp_path_factory):
     return protocol, names, out
 
 
+def test_an_environment_name_the_pool_cannot_hold_is_refused_before_the_run_writes(tiny_synth, tmp_path,
+                                                                                 capsys):
+    import yaml
+
+    data = yaml.safe_load(tiny_synth.read_text())
+    data["environments"] = data["environments"][:2]
+    data["environments"][1]["name"] = "dcc.v2"
+    data["data_root"] = str(tiny_synth.parent.resolve())
+    protocol = tmp_path / "dotted.yaml"
+    protocol.write_text(yaml.safe_dump(data))
+    out = tmp_path / "run"
+    assert main(run_arguments(protocol, "lifelongpr-plus", out, extra=POOL) + ["--quiet"]) != 0
+    assert "'dcc.v2'" in capsys.readouterr().err and not out.exists()
+    # without the pool the name is fine: the check belongs to the pool
+    LifelongPRPlus({}, TrainConfig()).check_environments(["dcc.v2"])
+
+
 def test_a_run_with_the_pool_keeps_each_environments_prompt(pool_run):
     protocol, names, out = pool_run
     results = json.loads((out / "results.json").read_text())

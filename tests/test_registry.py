@@ -5,6 +5,7 @@ import torch
 
 from lifelongpr.errors import CheckpointError, ConfigError, LifelongPRError
 from lifelongpr.models import MODEL_NAMES, Backbone, create_model, model_from_spec, model_spec
+from lifelongpr.models.registry import descriptor_dim
 
 
 def test_names():
@@ -21,6 +22,15 @@ def test_unknown_kwarg_names_the_key():
         create_model("pointnetvlad", num_cluster=64)
     with pytest.raises(ConfigError, match="'bogus'"):
         create_model("patchaugnet", bogus=1)
+
+
+@pytest.mark.parametrize("name, cfg", [("minkloc3d", {}), ("pointnetvlad", {}), ("patchaugnet", {}),
+                                       ("pointnetvlad", {"output_dim": 128}),
+                                       ("patchaugnet", {"output_dim": 64})])
+def test_descriptor_width_is_known_without_building_the_model(name, cfg):
+    """A plan (and the replay memory's bytes: each stored anchor keeps its descriptor) is made from
+    the configuration alone."""
+    assert descriptor_dim(name, **cfg) == create_model(name, seed=0, **cfg).descriptor_dim
 
 
 def test_prompt_dims_and_base_class():

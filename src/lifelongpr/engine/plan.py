@@ -9,8 +9,7 @@ document that may drift from it.
 from __future__ import annotations
 
 from ..config import RunConfig, to_dict
-from ..data.cloud_storage import memory_bytes
-from ..data.clouds import POINTS_PER_SUBMAP
+from ..models.registry import descriptor_dim
 from .components import create_strategy
 
 
@@ -33,9 +32,10 @@ def training_plan(cfg: RunConfig, environments: list[str], protocol_name: str, s
     if strategy.uses_memory:
         memory.update(to_dict(cfg.memory))
         memory["replay_fraction"] = strategy.replay_fraction
-        pairs, storage = strategy.memory_layout(cfg.memory.k_total)
-        memory.update(pairs=pairs, storage=storage,
-                      bytes=memory_bytes(pairs, storage, POINTS_PER_SUBMAP))
+        layout = strategy.memory_layout(cfg.memory.k_total,
+                                        descriptor_dim(cfg.model.backbone, **cfg.model.params),
+                                        len(environments))
+        memory.update(pairs=layout.pairs, storage=layout.storage, bytes=layout.bytes)
     return {"protocol": protocol_name, "method": cfg.method.get("name"), "backbone": cfg.model.backbone,
             "epoch_scale": cfg.train.epoch_scale, "stages": stages, "memory": memory}
 

@@ -235,6 +235,7 @@ class LifelongRun:
             raise ConfigError(f"--out {self.out}: exists and is not a directory")
         check_protocol_data(self.protocol)
         model = check_run_config(self.cfg, len(self.protocol.environments), self.strategy, self.device)
+        self.strategy.check_environments(self.protocol.names)
         if self.cfg.base_model and status == "new":
             self._load_base_model(model)
         return model
@@ -254,7 +255,8 @@ class LifelongRun:
         cfg, envs = self.cfg, self.protocol.environments
         names = self.protocol.names
         T = len(envs)
-        memory_pairs, memory_storage = self.strategy.memory_layout(cfg.memory.k_total)
+        memory_pairs, memory_storage, _ = self.strategy.memory_layout(
+            cfg.memory.k_total, model.backbone.descriptor_dim, T)
         memory = ReplayMemory(k_total=memory_pairs)
         mcfg = cfg.memory
         policy = SelectionPolicy(select=mcfg.select, forget=mcfg.forget, infoq=mcfg.infoq, tau=mcfg.tau,

@@ -35,6 +35,20 @@ from .prompt import PromptModule
 VARIANCE_FLOOR = 1e-3
 
 
+def check_entry_name(name: str) -> str:
+    """An entry is named after its environment, and a module's name cannot hold a '.'."""
+    if not isinstance(name, str) or not name or "." in name:
+        raise LifelongPRError(f"prompt pool: entry name {name!r}: expected a non-empty name without "
+                              "'.' (each entry is named after its environment: rename it in the protocol)")
+    return name
+
+
+def key_bytes(entries: int) -> int:
+    """Bytes of ``entries`` keys (float32 mean and variance of the signature, and a flag): state
+    drawn from each environment's training data, which a fair memory budget counts."""
+    return int(entries) * (2 * 4 * SIGNATURE_DIM + 1)
+
+
 class PoolEntry(nn.Module):
     """One environment of the pool: its key (signature mean and variance) and, for every
     environment but the first, its prompt module."""
@@ -75,9 +89,7 @@ class PromptPool(nn.Module):
         """A new entry (with a fresh, zero-output prompt module unless ``with_prompt`` is False)."""
         if name in self.entries:
             raise LifelongPRError(f"prompt pool: entry {name!r} exists already")
-        if not name or "." in name:
-            raise LifelongPRError(f"prompt pool: entry name {name!r}: expected a non-empty name "
-                                  "without '.' (an environment's name)")
+        check_entry_name(name)
         device = self._device()
         prompt = PromptModule(self.prompt_dim, **self.module_cfg).to(device) if with_prompt else None
         entry = PoolEntry(prompt).to(device)

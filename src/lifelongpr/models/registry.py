@@ -60,6 +60,13 @@ def _check_kwargs(name: str, cls: type, cfg: dict) -> None:
                               f"{', '.join(valid) or '(none)'}")
 
 
+def descriptor_dim(name: str, **cfg) -> int:
+    """The descriptor width of the backbone ``name`` built with ``cfg``."""
+    cls = model_class(name)
+    _check_kwargs(name, cls, cfg)
+    return cls.descriptor_dim_of(cfg)
+
+
 def create_model(name: str, seed: int | None = None, weights=None, **cfg) -> Backbone:
     """Build the backbone registered as ``name`` with keyword configuration ``cfg``.
 

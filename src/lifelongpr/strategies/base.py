@@ -17,6 +17,8 @@ from typing import Any, Callable
 import torch
 from torch import nn
 
+from ..data.cloud_storage import MemoryLayout, memory_bytes
+from ..data.clouds import POINTS_PER_SUBMAP
 from ..typed_mappings import from_dict
 from ..errors import ConfigError
 
@@ -208,10 +210,16 @@ class Strategy:
         """The phases of a stage as ``lifelongpr plan`` prints them."""
         return [phase.to_plan() for phase in self.phases(stage)]
 
-    def memory_layout(self, k_total: int) -> tuple[int, str]:
-        """``(place pairs, storage)`` of the replay memory for ``memory.k_total``: the faithful
-        methods keep ``k_total`` pairs as read (float32, :mod:`lifelongpr.data.cloud_storage`)."""
-        return k_total, "float32"
+    def memory_layout(self, k_total: int, descriptor_dim: int, environments: int) -> MemoryLayout:
+        """The replay memory for ``memory.k_total`` pairs, a backbone of ``descriptor_dim`` and a
+        protocol of ``environments``: the faithful methods keep ``k_total`` pairs as read (float32,
+        :mod:`lifelongpr.data.cloud_storage`)."""
+        return MemoryLayout(k_total, "float32",
+                            memory_bytes(k_total, "float32", POINTS_PER_SUBMAP, descriptor_dim))
+
+    def check_environments(self, names: list[str]) -> None:
+        """Refuse, before a run writes anything, a protocol whose environments this method cannot
+        train on (the faithful methods take any)."""
 
     def extra_modules(self) -> dict[str, nn.Module]:
         """Modules the strategy owns besides the model (CCL's heads); saved in checkpoints."""

@@ -7,7 +7,10 @@ can be switched back to the faithful behaviour, so its parts can be measured one
 - ``replay_storage``: how the memory keeps its clouds (:mod:`lifelongpr.data.cloud_storage`).
   The memory's size in bytes stays the faithful one's, ``memory.k_total`` place pairs of float32
   clouds (or ``memory_budget_bytes`` when set), and holds as many pairs as fit in the storage
-  format: 2x in float16, 3.99x in int8 (each cloud's centre and scale counted). Replay trains on
+  format: 1.96x in float16, 3.75x in int8, each pair counted with the state the memory keeps of
+  it and each int8 cloud with its centre and scale (:mod:`lifelongpr.data.cloud_storage`), and,
+  with the pool, its keys taken out of the budget. A budget above the faithful size is allowed
+  for experiments and warned about: it is no longer a comparison at equal memory. Replay trains on
   the clouds as the memory gives them back. Training compute does not grow: an epoch is one pass
   over the new environment, and a fixed half of each batch is replayed, whatever the memory holds.
 - ``infonce_weight``: an InfoNCE term over the batch's place pairs
@@ -30,18 +33,23 @@ Nothing here uses test data or environment labels at inference.
 
 from __future__ import annotations
 
+import logging
+import math
 import typing
 from dataclasses import dataclass
 
 import torch
 
-from ..data.cloud_storage import check_storage, memory_bytes, pairs_in_budget
+from ..data.cloud_storage import MemoryLayout, check_storage, memory_bytes, pair_bytes, pairs_in_budget
 from ..data.clouds import POINTS_PER_SUBMAP
 from ..errors import CheckpointError, ConfigError
 from ..losses.pair_contrastive import pair_info_nce
 from ..models.cloud_signature import CloudSignature
+from ..models.prompt_pool import check_entry_name, key_bytes
 from .base import Phase, StageContext
 from .lifelongpr import LifelongPR
+
+log = logging.getLogger(__name__)
 
 
 class LifelongPRPlus(LifelongPR):
@@ -63,10 +71,10 @@ class LifelongPRPlus(LifelongPR):
         if isinstance(p.memory_budget_bytes, bool) or p.memory_budget_bytes < 0:
             raise ConfigError(f"method.memory_budget_bytes: expected bytes >= 0 (0: memory.k_total "
                               f"float32 pairs), got {p.memory_budget_bytes!r}")
-        if not p.infonce_weight >= 0:
-            raise ConfigError(f"method.infonce_weight: expected a weight >= 0, got {p.infonce_weight!r}")
-        if not p.infonce_temperature > 0:
-            raise ConfigError(f"method.infonce_temperature: expected a temperature > 0, got "
+        if not (p.infonce_weight >= 0 and math.isfinite(p.infonce_weight)):
+            raise ConfigError(f"method.infonce_weight: expected a finite weight >= 0, got {p.infonce_weight!r}")
+        if not (p.infonce_temperature > 0 and math.isfinite(p.infonce_temperature)):
+            raise ConfigError(f"method.infonce_temperature: expected a finite temperature > 0, got "
                               f"{p.infonce_temperature!r}")
         if p.prompt_pool and not p.prompt:
             raise ConfigError("method.prompt_pool: a pool of prompts needs method.prompt=true")
@@ -74,16 +82,30 @@ class LifelongPRPlus(LifelongPR):
         self._first_env: str | None = None
         self._first_signatures: torch.Tensor | None = None
 
-    def memory_layout(self, k_total: int) -> tuple[int, str]:
+    def memory_layout(self, k_total: int, descriptor_dim: int, environments: int) -> MemoryLayout:
         p = self.params
-        budget = p.memory_budget_bytes or memory_bytes(k_total, "float32", POINTS_PER_SUBMAP)
-        pairs = pairs_in_budget(budget, p.replay_storage, POINTS_PER_SUBMAP)
-        if budget > 0 and pairs < 1:
-            one_pair = memory_bytes(1, p.replay_storage, POINTS_PER_SUBMAP)
+        faithful = memory_bytes(k_total, "float32", POINTS_PER_SUBMAP, descriptor_dim)
+        budget = p.memory_budget_bytes or faithful
+        # the pool's keys summarise each environment's training data: they come out of the budget
+        keys = key_bytes(environments) if p.prompt_pool else 0
+        pairs = pairs_in_budget(budget - keys, p.replay_storage, POINTS_PER_SUBMAP, descriptor_dim)
+        if pairs < 1:
+            one_pair = pair_bytes(p.replay_storage, POINTS_PER_SUBMAP, descriptor_dim)
             raise ConfigError(f"method.memory_budget_bytes: {budget} bytes hold no place pair of "
-                              f"{POINTS_PER_SUBMAP}-point clouds in {p.replay_storage} (one pair: "
-                              f"{one_pair} bytes)")
-        return pairs, p.replay_storage
+                              f"{POINTS_PER_SUBMAP}-point clouds in {p.replay_storage} (one pair with "
+                              f"its state: {one_pair} bytes" + (f", the prompt pool's keys: {keys}" if keys else "")
+                              + ")")
+        if budget > faithful:
+            log.warning("lifelongpr-plus: method.memory_budget_bytes %d is above the faithful "
+                        "memory's %d bytes: the comparison with lifelongpr is not at equal memory",
+                        budget, faithful)
+        used = memory_bytes(pairs, p.replay_storage, POINTS_PER_SUBMAP, descriptor_dim) + keys
+        return MemoryLayout(pairs, p.replay_storage, used)
+
+    def check_environments(self, names: list[str]) -> None:
+        if self.params.prompt_pool:  # the pool names an entry after each environment
+            for name in names:
+                check_entry_name(name)
 
     def loss_of(self, ctx: StageContext, phase: Phase, batch, epoch: int, embeddings: torch.Tensor):
         loss, stats = super().loss_of(ctx, phase, batch, epoch, embeddings)

@@ -1,5 +1,5 @@
 # lifelongpr-plus: LifelongPR (configs/methods/lifelongpr.yaml, every setting kept) with a replay
-# memory of the same size in bytes that keeps its clouds in int8 (3.99x the place pairs), and an
+# memory of the same size in bytes that keeps its clouds in int8 (3.75x the place pairs), and an
 # optional in-batch InfoNCE term. Its parts are measured one at a time (docs/results.md).
 method:
   name: lifelongpr-plus
