@@ -55,6 +55,13 @@ def test_stored_clouds_come_back_within_the_formats_error():
     error = (small - cloud).abs().max(0).values
     assert bool((error > 0).all()) and bool((error <= extent / 254 + 1e-6).all())
     assert small.dtype == torch.float32 and small.shape == cloud.shape
+    # off-centre and metric (a cloud read in metres, far from the origin): int8 keeps its bound,
+    # relative to the cloud's own extent, and float16 its relative one
+    far = cloud * torch.tensor([40.0, 40.0, 5.0]) + torch.tensor([500.0, -300.0, 20.0])
+    far_extent = (far.max(0).values - far.min(0).values) / 2
+    far_error = (stored_cloud(far, "int8") - far).abs().max(0).values
+    assert bool((far_error <= far_extent / 254 + 1e-4).all())
+    assert bool(((stored_cloud(far, "float16") - far).abs() <= far.abs() * 2 ** -11).all())
     # a flat axis (all points at one height) neither divides by zero nor moves
     flat = cloud.clone()
     flat[:, 2] = 0.25
