@@ -30,8 +30,13 @@ for protocol in $protocols; do
         # CCL's later stages at its release's own rate (its first stage keeps the setting's): its
         # loss turned non-finite at train.lr_scale 10 (synth-seq1 seed 1, in its second stage) and
         # at 3 (the same seed, in its third), and the rule fixed before its runs steps a diverging
-        # method down 10 -> 3 -> 1, for every seed alike, named in its label (docs/results.md)
-        ccl) label=ccl-lr1; settings=(--set train.lr_scale=1 --set name=ccl-lr1) ;;
+        # method down 10 -> 3 -> 1, for every seed alike, named in its label (docs/results.md).
+        # In its release's batches of 32 clouds, every stage: the setting's 8 leave its BatchNorm
+        # layers 4 new clouds (2 pairs) a batch in the later stages, and one seed's second stage
+        # learned 20 points less on both domains than in batches of 32 (docs/results.md)
+        ccl) label=ccl-lr1-b32
+             settings=(--set train.lr_scale=1 --set train.batch_size=32 --set train.batch_size_limit=32
+                       --set name=$label) ;;
       esac
       run="$out/$protocol/$label-seed$seed"
       case $method in

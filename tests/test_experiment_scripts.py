@@ -176,22 +176,24 @@ def test_jobs_run_the_batch_two_at_a_time_with_bases_shared_and_the_report_last(
     assert sum(c.startswith("end ") for c in calls[:-1]) == 4
 
 
-def test_ccl_rows_run_their_later_stages_at_the_stepped_down_rate_under_their_own_label(tmp_path):
+def test_ccl_rows_run_at_the_stepped_down_rate_in_the_release_batch_under_their_own_label(tmp_path):
     # its loss turned non-finite at the setting's train.lr_scale 10, then at 3: every CCL run of
-    # the batch takes 1, and its folder and label say so, so that no run of another rate is
-    # resumed or reported as the same row
+    # the batch takes 1, and its release's batch of 32, and its folder and label say so, so that
+    # no run of another rate or batch is resumed or reported as the same row
     out = tmp_path / "h2h"
     done, calls = _batch(tmp_path, "head_to_head.sh", [str(out), "0 1", "synth-seq1", "ft ccl"])
     assert done.returncode == 0, done.stderr
     runs = {c.split()[1]: c for c in calls if c.startswith("run ")}
     seq = out / "synth-seq1"
-    assert sorted(runs) == sorted(str(seq / f"{row}-seed{s}") for row in ("ft", "ccl-lr1") for s in (0, 1))
+    assert sorted(runs) == sorted(str(seq / f"{row}-seed{s}") for row in ("ft", "ccl-lr1-b32") for s in (0, 1))
     for seed in (0, 1):
-        line = runs[str(seq / f"ccl-lr1-seed{seed}")]
+        line = runs[str(seq / f"ccl-lr1-b32-seed{seed}")]
         assert "--method ccl " in line
-        assert "--set train.lr_scale=1 --set name=ccl-lr1" in line
+        assert ("--set train.lr_scale=1 --set train.batch_size=32 --set train.batch_size_limit=32 "
+                "--set name=ccl-lr1-b32") in line
         assert "base_model" not in line  # its first stage is its own (contrastive)
-        assert "lr_scale" not in runs[str(seq / f"ft-seed{seed}")]
+        ft = runs[str(seq / f"ft-seed{seed}")]
+        assert "lr_scale" not in ft and "batch_size" not in ft  # the setting's, for every other method
 
 
 def test_a_failed_job_stops_new_starts_and_the_batch_but_not_the_runs_going(tmp_path):
