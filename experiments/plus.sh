@@ -19,13 +19,14 @@ h2h=${H2H:-results/head_to_head}
 settings() {  # the --set overrides of a row, on top of the shipped lifelongpr-plus settings
   case $1 in
     lifelongpr) ;;                                               # the faithful method (--method lifelongpr)
-    plus) ;;                                                     # int8 replay: 3.75x the pairs
-    plus-float16) echo "method.replay_storage=float16" ;;        # 1.96x the pairs
+    plus) ;;                                                     # int8 replay: 3.75x the pairs (120 for 32)
+    plus-float16) echo "method.replay_storage=float16" ;;        # 1.94x the pairs (62 for 32)
     plus-float32) echo "method.replay_storage=float32" ;;        # the faithful memory (a check)
     plus-teacher-prompt) echo "method.teacher_prompt=true" ;;
     # a prompt module per environment, routed by keys, the teacher with each sample's own prompt
     plus-pool) echo "method.prompt_pool=true method.teacher_prompt=true" ;;
-    # the pool alone, on the faithful float32 memory: what the pool does without the extra pairs
+    # the pool alone, on the faithful float32 memory (less its keys' bytes: 31 pairs for 32): what
+    # the pool does without the extra pairs
     pool-float32) echo "method.replay_storage=float32 method.prompt_pool=true method.teacher_prompt=true" ;;
     # the stored pairs the model forgets most, not the most diverse ones, when a share shrinks
     plus-forgetting) echo "memory.forget=forgetting" ;;

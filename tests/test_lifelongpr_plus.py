@@ -136,11 +136,13 @@ def test_memory_layout_keeps_the_faithful_bytes():
             assert layout.bytes <= faithful_32
 
 
-def test_a_budget_above_the_faithful_memory_is_flagged(caplog):
+def test_a_budget_above_the_faithful_memory_is_recorded_beside_it(capsys):
     budget = 2 * (32 * (2 * 4096 * 12 + PAIR_STATE))
-    with caplog.at_level("WARNING"):
-        pairs = LifelongPRPlus({"memory_budget_bytes": budget}, TrainConfig()).memory_layout(32, 256, 4).pairs
-    assert pairs == 240 and "not at equal memory" in caplog.text
+    assert LifelongPRPlus({"memory_budget_bytes": budget}, TrainConfig()).memory_layout(32, 256, 4).pairs == 240
+    assert main(["plan", "--protocol", "synth-seq2", "--method", "lifelongpr-plus", "--config", "small",
+                 "--set", f"method.memory_budget_bytes={budget}"]) == 0
+    memory = json.loads(capsys.readouterr().out)["memory"]
+    assert memory["faithful_bytes"] == 32 * (2 * 4096 * 12 + PAIR_STATE) < memory["bytes"]
 
 
 def test_an_epoch_is_as_long_whatever_the_memory_holds():
@@ -165,6 +167,8 @@ def test_an_epoch_is_as_long_whatever_the_memory_holds():
 
 @pytest.mark.parametrize("params, key", [
     ({"memory_budget_bytes": 1000}, "method.memory_budget_bytes"),
+    # the default budget (memory.k_total pairs) less the pool's keys holds no float32 pair
+    ({"replay_storage": "float32", "prompt_pool": True, "k_total": 1}, r"memory.k_total \(1 float32.*prompt_pool"),
     ({"memory_budget_bytes": -1}, "method.memory_budget_bytes"),
     ({"replay_storage": "int4"}, "method.replay_storage"),
     ({"infonce_weight": -0.5}, "method.infonce_weight"),
@@ -173,8 +177,10 @@ def test_an_epoch_is_as_long_whatever_the_memory_holds():
     ({"infonce_wieght": 1.0}, "infonce_wieght"),
 ])
 def test_bad_settings_name_their_key(params, key):
+    params = dict(params)
+    k_total = params.pop("k_total", 32)
     with pytest.raises(ConfigError, match=key):
-        LifelongPRPlus(params, TrainConfig()).memory_layout(32, 256, 4)
+        LifelongPRPlus(params, TrainConfig()).memory_layout(k_total, 256, 4)
 
 
 def test_shipped_settings_are_the_faithful_methods_plus_its_own():

@@ -24,13 +24,18 @@ def test_unknown_kwarg_names_the_key():
         create_model("patchaugnet", bogus=1)
 
 
-@pytest.mark.parametrize("name, cfg", [("minkloc3d", {}), ("pointnetvlad", {}), ("patchaugnet", {}),
-                                       ("pointnetvlad", {"output_dim": 128}),
-                                       ("patchaugnet", {"output_dim": 64})])
-def test_descriptor_width_is_known_without_building_the_model(name, cfg):
-    """A plan (and the replay memory's bytes: each stored anchor keeps its descriptor) is made from
-    the configuration alone."""
-    assert descriptor_dim(name, **cfg) == create_model(name, seed=0, **cfg).descriptor_dim
+@pytest.mark.parametrize("name, cfg, width", [("minkloc3d", {}, 256), ("pointnetvlad", {}, 256),
+                                              ("patchaugnet", {}, 256), ("pointnetvlad", {"output_dim": 128}, 128),
+                                              ("patchaugnet", {"output_dim": 64}, 64)])
+def test_descriptor_width_for_a_plan_leaves_the_random_stream_alone(name, cfg, width):
+    """A plan (and the replay memory's bytes: each stored anchor keeps its descriptor) reads the
+    width off the model it describes; building it for that must not shift a run's random draws."""
+    torch.manual_seed(3)
+    before = torch.get_rng_state()
+    assert descriptor_dim(name, **cfg) == width
+    assert torch.equal(torch.get_rng_state(), before)
+    with pytest.raises(ConfigError, match="'bogus'"):
+        descriptor_dim(name, bogus=1)
 
 
 def test_prompt_dims_and_base_class():

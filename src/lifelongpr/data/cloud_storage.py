@@ -14,9 +14,11 @@ memory of a fixed size in bytes holds more place pairs when each cloud is kept s
 Besides its two clouds, a stored pair keeps state that a memory of more pairs keeps more of, and
 the byte counts include it (:func:`pair_state_bytes`): the anchor's descriptor, as
 :class:`lifelongpr.memory.ReplayMemory` holds it (float64) for the diversity and forgetting terms,
-and each cloud's position (two float64) and timestamp (int64). The ids of each cloud's positives
-and non-negatives are not counted: they follow from the stored positions and the protocol's
-thresholds, and the memory keeps them only as a cache of that.
+and each cloud's position (two float64) and timestamp (int64). Not counted: the ids of each
+cloud's positives and non-negatives (they follow from the stored positions and the protocol's
+thresholds: a cache), the anchors' positions kept a second time beside their descriptors (the
+same values), and each cloud's id and path (how this code finds the cloud on disk; a memory
+that holds the clouds themselves needs neither).
 
 Pure functions: clouds (N, 3) in, clouds or byte counts out. ``stored_cloud`` gives back what the
 memory would return for a cloud (encode, then decode), which is what replay trains on.

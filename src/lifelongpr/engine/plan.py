@@ -9,6 +9,8 @@ document that may drift from it.
 from __future__ import annotations
 
 from ..config import RunConfig, to_dict
+from ..data.cloud_storage import memory_bytes
+from ..data.clouds import POINTS_PER_SUBMAP
 from ..models.registry import descriptor_dim
 from .components import create_strategy
 
@@ -32,10 +34,12 @@ def training_plan(cfg: RunConfig, environments: list[str], protocol_name: str, s
     if strategy.uses_memory:
         memory.update(to_dict(cfg.memory))
         memory["replay_fraction"] = strategy.replay_fraction
-        layout = strategy.memory_layout(cfg.memory.k_total,
-                                        descriptor_dim(cfg.model.backbone, **cfg.model.params),
-                                        len(environments))
-        memory.update(pairs=layout.pairs, storage=layout.storage, bytes=layout.bytes)
+        width = descriptor_dim(cfg.model.backbone, **cfg.model.params)
+        layout = strategy.memory_layout(cfg.memory.k_total, width, len(environments))
+        # the faithful size beside it: memory.k_total pairs kept as read, what a method that keeps
+        # more is compared at
+        memory.update(pairs=layout.pairs, storage=layout.storage, bytes=layout.bytes,
+                      faithful_bytes=memory_bytes(cfg.memory.k_total, "float32", POINTS_PER_SUBMAP, width))
     return {"protocol": protocol_name, "method": cfg.method.get("name"), "backbone": cfg.model.backbone,
             "epoch_scale": cfg.train.epoch_scale, "stages": stages, "memory": memory}
 

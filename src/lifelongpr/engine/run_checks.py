@@ -79,10 +79,14 @@ def check_train_settings(cfg: RunConfig) -> None:
         raise ConfigError(f"memory.k_total: expected >= 0, got {cfg.memory.k_total!r}")
 
 
-def check_run_config(cfg: RunConfig, stages: int, strategy=None, device: torch.device | None = None):
+def check_run_config(cfg: RunConfig, stages: int, strategy=None, device: torch.device | None = None,
+                     environment_names: list[str] | None = None):
     """Everything about a configuration that can be refused before a run writes: the method and
-    its parameters, the loop settings, every stage's schedule and the model. Returns the model."""
+    its parameters, the loop settings, every stage's schedule, the environments' names (when
+    given) and the model. Returns the model."""
     strategy = strategy if strategy is not None else create_strategy(cfg)
     check_train_settings(cfg)
     check_schedule(strategy, stages)
+    if environment_names is not None:
+        strategy.check_environments(list(environment_names))
     return create_run_model(cfg, device if device is not None else torch.device("cpu"))

@@ -188,6 +188,11 @@ class LifelongRun:
             state = self._load_state() if status == "unfinished" else None
             if self.progress:
                 log.info("%s", plan_summary(self.plan))
+            memory = self.plan["memory"]
+            if self.dist.is_main and memory["used"] and memory["bytes"] > memory["faithful_bytes"]:
+                log.warning("%s: the replay memory takes %d bytes, above the %d of memory.k_total "
+                            "float32 pairs: not a comparison at equal memory", self.out,
+                            memory["bytes"], memory["faithful_bytes"])
             return self._run(state, model)
 
     def _load_state(self) -> dict:
@@ -234,8 +239,8 @@ class LifelongRun:
         if self.out.exists() and not self.out.is_dir():
             raise ConfigError(f"--out {self.out}: exists and is not a directory")
         check_protocol_data(self.protocol)
-        model = check_run_config(self.cfg, len(self.protocol.environments), self.strategy, self.device)
-        self.strategy.check_environments(self.protocol.names)
+        model = check_run_config(self.cfg, len(self.protocol.environments), self.strategy, self.device,
+                                 environment_names=self.protocol.names)
         if self.cfg.base_model and status == "new":
             self._load_base_model(model)
         return model

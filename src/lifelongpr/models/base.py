@@ -24,13 +24,6 @@ class Backbone(nn.Module):
         super().__init__()
         self.config: dict = {}
 
-    @classmethod
-    def descriptor_dim_of(cls, cfg: dict) -> int:
-        """The descriptor width of this backbone built with keyword configuration ``cfg``, without
-        building it (a plan is made from the configuration alone). A backbone whose width is set by
-        another argument than ``output_dim`` says so here."""
-        return int(cfg.get("output_dim", cls.descriptor_dim))
-
     def forward(self, clouds: torch.Tensor, prompt: torch.Tensor | None = None) -> torch.Tensor:
         """``clouds`` (B, N, 3) and an optional ``prompt`` (B, N, prompt_dim) -> (B, descriptor_dim).
 

@@ -61,10 +61,10 @@ def _check_kwargs(name: str, cls: type, cfg: dict) -> None:
 
 
 def descriptor_dim(name: str, **cfg) -> int:
-    """The descriptor width of the backbone ``name`` built with ``cfg``."""
-    cls = model_class(name)
-    _check_kwargs(name, cls, cfg)
-    return cls.descriptor_dim_of(cfg)
+    """The descriptor width of the backbone ``name`` built with ``cfg``: read off a model built for
+    the purpose (a few milliseconds; no data, and the global random stream untouched), so that a
+    plan and the run it describes cannot disagree, whatever argument sets a plugin's width."""
+    return int(create_model(name, seed=0, **cfg).descriptor_dim)
 
 
 def create_model(name: str, seed: int | None = None, weights=None, **cfg) -> Backbone:

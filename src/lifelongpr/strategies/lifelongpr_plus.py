@@ -10,7 +10,8 @@ can be switched back to the faithful behaviour, so its parts can be measured one
   format: 1.96x in float16, 3.75x in int8, each pair counted with the state the memory keeps of
   it and each int8 cloud with its centre and scale (:mod:`lifelongpr.data.cloud_storage`), and,
   with the pool, its keys taken out of the budget. A budget above the faithful size is allowed
-  for experiments and warned about: it is no longer a comparison at equal memory. Replay trains on
+  for experiments; the plan records both sizes and the run warns that it is no longer a
+  comparison at equal memory. Replay trains on
   the clouds as the memory gives them back. Training compute does not grow: an epoch is one pass
   over the new environment, and a fixed half of each batch is replayed, whatever the memory holds.
 - ``infonce_weight``: an InfoNCE term over the batch's place pairs
@@ -33,7 +34,6 @@ Nothing here uses test data or environment labels at inference.
 
 from __future__ import annotations
 
-import logging
 import math
 import typing
 from dataclasses import dataclass
@@ -48,8 +48,6 @@ from ..models.cloud_signature import CloudSignature
 from ..models.prompt_pool import check_entry_name, key_bytes
 from .base import Phase, StageContext
 from .lifelongpr import LifelongPR
-
-log = logging.getLogger(__name__)
 
 
 class LifelongPRPlus(LifelongPR):
@@ -91,14 +89,11 @@ class LifelongPRPlus(LifelongPR):
         pairs = pairs_in_budget(budget - keys, p.replay_storage, POINTS_PER_SUBMAP, descriptor_dim)
         if pairs < 1:
             one_pair = pair_bytes(p.replay_storage, POINTS_PER_SUBMAP, descriptor_dim)
-            raise ConfigError(f"method.memory_budget_bytes: {budget} bytes hold no place pair of "
-                              f"{POINTS_PER_SUBMAP}-point clouds in {p.replay_storage} (one pair with "
-                              f"its state: {one_pair} bytes" + (f", the prompt pool's keys: {keys}" if keys else "")
-                              + ")")
-        if budget > faithful:
-            log.warning("lifelongpr-plus: method.memory_budget_bytes %d is above the faithful "
-                        "memory's %d bytes: the comparison with lifelongpr is not at equal memory",
-                        budget, faithful)
+            source = ("method.memory_budget_bytes" if p.memory_budget_bytes
+                      else f"memory.k_total ({k_total} float32 pairs)")
+            raise ConfigError(f"{source}: {budget} bytes hold no place pair of {POINTS_PER_SUBMAP}-point "
+                              f"clouds in {p.replay_storage} (one pair with its state: {one_pair} bytes"
+                              + (f"; method.prompt_pool's keys take {keys}" if keys else "") + ")")
         used = memory_bytes(pairs, p.replay_storage, POINTS_PER_SUBMAP, descriptor_dim) + keys
         return MemoryLayout(pairs, p.replay_storage, used)
 
