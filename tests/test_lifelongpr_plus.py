@@ -122,6 +122,8 @@ def test_memory_layout_keeps_the_faithful_bytes():
     assert strategy_class("lifelongpr")({}, train).memory_layout(32, 256, 4) == (32, "float32", faithful_32)
     one_pair = 2 * (4096 * 3 + 24) + PAIR_STATE
     assert LifelongPRPlus({"memory_budget_bytes": one_pair}, train).memory_layout(32, 256, 4)[:2] == (1, "int8")
+    # memory.k_total 0 turns replay off, as for the faithful method
+    assert plus.memory_layout(0, 256, 4) == (0, "int8", 0)
     # a wider descriptor costs every pair more
     assert plus.memory_layout(32, 1024, 4)[0] < 120
     # the prompt pool's keys come out of the budget: the faithful float32 memory then holds a pair less

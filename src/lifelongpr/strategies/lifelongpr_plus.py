@@ -87,7 +87,7 @@ class LifelongPRPlus(LifelongPR):
         # the pool's keys summarise each environment's training data: they come out of the budget
         keys = key_bytes(environments) if p.prompt_pool else 0
         pairs = pairs_in_budget(budget - keys, p.replay_storage, POINTS_PER_SUBMAP, descriptor_dim)
-        if pairs < 1:
+        if budget > 0 and pairs < 1:  # (memory.k_total 0 turns replay off: no pair is asked for)
             one_pair = pair_bytes(p.replay_storage, POINTS_PER_SUBMAP, descriptor_dim)
             source = ("method.memory_budget_bytes" if p.memory_budget_bytes
                       else f"memory.k_total ({k_total} float32 pairs)")
