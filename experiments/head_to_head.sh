@@ -27,7 +27,7 @@ for protocol in $protocols; do
       label=$method
       shared=() settings=()
       case $method in
-        # CCL's later stages at its release's own rate (its first stage keeps the setting's): its
+        # CCL's later stages at its release's own rate (its first stage keeps the setting's rate): its
         # loss turned non-finite at train.lr_scale 10 (synth-seq1 seed 1, in its second stage) and
         # at 3 (the same seed, in its third), and the rule fixed before its runs steps a diverging
         # method down 10 -> 3 -> 1, for every seed alike, named in its label (docs/results.md).
