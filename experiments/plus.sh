@@ -11,30 +11,13 @@
 set -euo pipefail
 . "$(dirname "$0")/base_model.sh"
 . "$(dirname "$0")/jobs.sh"
+. "$(dirname "$0")/plus_rows.sh"
 out=${1:-results/plus}
 seeds=${2:-"0 1 2 3 4"}
 protocols=${3:-"synth-seq1 synth-seq2"}
 rows=${4:-"lifelongpr plus plus-float16 plus-teacher-prompt plus-pool pool-float32 plus-forgetting"}
 h2h=${H2H:-results/head_to_head}
-settings() {  # the --set overrides of a row, on top of the shipped lifelongpr-plus settings
-  case $1 in
-    lifelongpr) ;;                                               # the faithful method (--method lifelongpr)
-    plus) ;;                                                     # int8 replay: 3.75x the pairs (120 for 32)
-    plus-float16) echo "method.replay_storage=float16" ;;        # 1.94x the pairs (62 for 32)
-    plus-float32) echo "method.replay_storage=float32" ;;        # the faithful memory (a check)
-    plus-teacher-prompt) echo "method.teacher_prompt=true" ;;
-    # a prompt module per environment, routed by keys, the teacher with each sample's own prompt
-    plus-pool) echo "method.prompt_pool=true method.teacher_prompt=true" ;;
-    # the pool alone, on the faithful float32 memory (less its keys' bytes: 31 pairs for 32): what
-    # the pool does without the extra pairs
-    pool-float32) echo "method.replay_storage=float32 method.prompt_pool=true method.teacher_prompt=true" ;;
-    # the stored pairs the model forgets most, not the most diverse ones, when a share shrinks
-    plus-forgetting) echo "memory.forget=forgetting" ;;
-    plus-infonce-*) echo "method.infonce_weight=${1#plus-infonce-}" ;;  # W from infonce_sweep.sh
-    *) echo "plus.sh: unknown row $1" >&2; exit 2 ;;
-  esac
-}
-for row in $rows; do settings "$row" > /dev/null; done  # an unknown row stops the batch before any run
+plus_check_rows "$rows"
 read -r first_row _ <<< "$rows"
 for protocol in $protocols; do
   lifelongpr generate --protocol "$protocol" --scale small --seed 0 --out "data/$protocol"
@@ -43,12 +26,11 @@ for protocol in $protocols; do
   # row by row, each over the seeds: with JOBS > 1 every seed's first row has started (it trains
   # the seed's base where the head-to-head's is gone) before the rows that load it
   for row in $rows; do
-    method=lifelongpr-plus
-    [ "$row" = lifelongpr ] && method=lifelongpr
+    method=$(plus_row_method "$row")
     for seed in $seeds; do
       run="$out/$protocol/$row-seed$seed"
       sets=(--set "name=$row")
-      for s in $(settings "$row"); do sets+=(--set "$s"); done
+      for s in $(plus_row_settings "$row"); do sets+=(--set "$s"); done
       wait_for_slot
       bases=()
       needs_base "$run" && mapfile -t bases < <(row_bases "$out/$protocol/$first_row-seed$seed" "$run" "$h2h" "$protocol" "$seed")

@@ -242,9 +242,9 @@ def test_every_sweep_runs_through_the_job_slots_and_reports_last(tmp_path):
         ("plus.sh", [str(out / "plus"), "0 1", "synth-seq2", "plus plus-pool"],
          lambda s: [out / "plus" / "synth-seq2" / f"{r}-seed{s}" for r in ("plus", "plus-pool")],
          lambda s: (out / "plus" / "synth-seq2" / f"plus-seed{s}",)),
-        ("infonce_sweep.sh", [str(out / "nce"), "0 1", "0 0.3"],
-         lambda s: [out / "nce" / f"infonce-{w}-seed{s}" for w in ("0", "0.3")],
-         lambda s: (out / "nce" / f"infonce-0-seed{s}",)),
+        ("plus_validation.sh", [str(out / "val"), "0 1", "lifelongpr plus-infonce-0.3"],
+         lambda s: [out / "val" / f"{r}-seed{s}" for r in ("lifelongpr", "plus-infonce-0.3")],
+         lambda s: (out / "val" / f"lifelongpr-seed{s}",)),
     ]
     for script, args, expected, bases in cases:
         folder = tmp_path / script.removesuffix(".sh")  # a folder of its own: no base left by another
@@ -263,10 +263,40 @@ def test_every_sweep_runs_through_the_job_slots_and_reports_last(tmp_path):
                     assert any(f"--set base_model={b}/stage_0.pt" in c for b in bases(seed)), (script, c)
 
 
-def test_an_unknown_plus_row_stops_the_batch_before_any_run(tmp_path):
-    done, calls = _batch(tmp_path, "plus.sh", [str(tmp_path / "plus"), "0", "synth-seq2", "plus nonsense"])
+@pytest.mark.parametrize("script, args", [("plus.sh", ["0", "synth-seq2", "plus nonsense"]),
+                                          ("plus_validation.sh", ["0", "lifelongpr nonsense"])])
+def test_an_unknown_plus_row_stops_the_batch_before_any_run(tmp_path, script, args):
+    done, calls = _batch(tmp_path, script, [str(tmp_path / "out"), *args])
     assert done.returncode == 2 and "unknown row nonsense" in done.stderr
     assert not [c for c in calls if c.startswith("run ")]
+
+
+def test_the_validation_rows_run_on_the_split_as_the_test_batch_runs_them(tmp_path):
+    # a row is the same run in both batches (method and overrides): only the data differ
+    runs = {}
+    for where, script, args in (("val", "plus_validation.sh", ["0", "lifelongpr plus-pool"]),
+                                ("test", "plus.sh", ["0", "synth-seq2", "lifelongpr plus-pool"])):
+        (tmp_path / where).mkdir()
+        done, calls = _batch(tmp_path / where, script, [str(tmp_path / where / "out"), *args])
+        assert done.returncode == 0, done.stderr
+        runs[where] = [c.split(" args=", 1)[1].split() for c in calls if c.startswith("run ")]
+    assert len(runs["val"]) == len(runs["test"]) == 2
+
+    def without_paths(words: list[str]) -> list[str]:
+        kept, skip = [], False
+        for word in words:
+            if not skip and word not in ("--protocol", "--out") and not word.startswith("base_model="):
+                kept.append(word)
+            skip = word in ("--protocol", "--out")
+        return kept
+
+    for val, test in zip(runs["val"], runs["test"]):
+        assert val[val.index("--protocol") + 1] == "data/synth-seq2-val/protocol.yaml"
+        assert test[test.index("--protocol") + 1] == "data/synth-seq2/protocol.yaml"
+        assert without_paths(val) == without_paths(test)
+    # the pool row loads the faithful row's first stage in both
+    assert "method.prompt_pool=true" in runs["val"][1]
+    assert any(w.startswith("base_model=") and "lifelongpr-seed0" in w for w in runs["val"][1])
 
 
 @pytest.mark.parametrize("jobs", ["1", "2"])

@@ -1,0 +1,31 @@
+# Sourced by the lifelongpr-plus batches (plus.sh on the test protocols, plus_validation.sh on the
+# validation split): the rows they know, so that a row means the same run in both.
+#   plus_row_settings ROW   prints the row's --set overrides, one a word, on top of the shipped
+#                           lifelongpr-plus settings (exit 2 for an unknown row)
+#   plus_row_method ROW     prints the method the row runs
+#   plus_check_rows ROWS    stops the batch (exit 2) at an unknown row, before any run
+plus_row_settings() {
+  case $1 in
+    lifelongpr) ;;                                               # the faithful method (--method lifelongpr)
+    plus) ;;                                                     # int8 replay: 3.75x the pairs (120 for 32)
+    plus-float16) echo "method.replay_storage=float16" ;;        # 1.94x the pairs (62 for 32)
+    plus-float32) echo "method.replay_storage=float32" ;;        # the faithful memory (a check)
+    plus-teacher-prompt) echo "method.teacher_prompt=true" ;;
+    # a prompt module per environment, routed by keys, the teacher with each sample's own prompt
+    plus-pool) echo "method.prompt_pool=true method.teacher_prompt=true" ;;
+    # the pool alone, on the faithful float32 memory (less its keys' bytes: 31 pairs for 32): what
+    # the pool does without the extra pairs
+    pool-float32) echo "method.replay_storage=float32 method.prompt_pool=true method.teacher_prompt=true" ;;
+    # the stored pairs the model forgets most, not the most diverse ones, when a share shrinks
+    plus-forgetting) echo "memory.forget=forgetting" ;;
+    plus-infonce-*) echo "method.infonce_weight=${1#plus-infonce-}" ;;  # weight W, chosen on the validation split
+    *) echo "plus rows: unknown row $1" >&2; return 2 ;;
+  esac
+}
+plus_row_method() {
+  if [ "$1" = lifelongpr ]; then echo lifelongpr; else echo lifelongpr-plus; fi
+}
+plus_check_rows() {
+  local row
+  for row in $1; do plus_row_settings "$row" > /dev/null || exit 2; done
+}
