@@ -18,6 +18,8 @@ plus_row_settings() {
     pool-float32) echo "method.replay_storage=float32 method.prompt_pool=true method.teacher_prompt=true" ;;
     # the stored pairs the model forgets most, not the most diverse ones, when a share shrinks
     plus-forgetting) echo "memory.forget=forgetting" ;;
+    # batches of 32 clouds from the second stage on (16 pairs, 8 of them replayed), CCL's batch
+    plus-b32) echo "method.later_batch_size=32" ;;
     plus-infonce-*) echo "method.infonce_weight=${1#plus-infonce-}" ;;  # weight W, chosen on the validation split
     *) echo "plus rows: unknown row $1" >&2; return 2 ;;
   esac

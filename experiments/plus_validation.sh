@@ -14,7 +14,7 @@ set -euo pipefail
 . "$(dirname "$0")/plus_rows.sh"
 out=${1:-results/plus_validation}
 seeds=${2:-"0 1 2"}
-rows=${3:-"lifelongpr plus plus-pool plus-infonce-0.1 plus-infonce-0.3 plus-infonce-1"}
+rows=${3:-"lifelongpr plus plus-b32 plus-pool plus-infonce-0.1 plus-infonce-0.3 plus-infonce-1"}
 plus_check_rows "$rows"
 read -r first_row _ <<< "$rows"
 lifelongpr generate --protocol synth-seq2 --scale small --seed 0 --out data/synth-seq2

@@ -177,6 +177,9 @@ def test_an_epoch_is_as_long_whatever_the_memory_holds():
     ({"infonce_weight": float("inf")}, "method.infonce_weight"),
     ({"infonce_temperature": 0.0}, "method.infonce_temperature"),
     ({"infonce_wieght": 1.0}, "infonce_wieght"),
+    ({"later_batch_size": 1}, "method.later_batch_size"),
+    ({"later_batch_size": -8}, "method.later_batch_size"),
+    ({"later_batch_size": True}, "method.later_batch_size"),
 ])
 def test_bad_settings_name_their_key(params, key):
     params = dict(params)
@@ -191,9 +194,19 @@ def test_shipped_settings_are_the_faithful_methods_plus_its_own():
     plus = yaml.safe_load((methods / "lifelongpr-plus.yaml").read_text())
     assert plus["memory"] == faithful["memory"]
     own = {"name", "replay_storage", "memory_budget_bytes", "infonce_weight", "infonce_temperature",
-           "prompt_pool"}
+           "prompt_pool", "later_batch_size"}
     assert {k: v for k, v in plus["method"].items() if k not in own} == \
         {k: v for k, v in faithful["method"].items() if k != "name"}
+
+
+def test_the_later_batch_changes_the_later_stages_only(capsys):
+    assert main(["plan", "--protocol", "synth-seq2", "--method", "lifelongpr-plus", "--config", "small",
+                 "--set", "method.later_batch_size=32"]) == 0
+    stages = json.loads(capsys.readouterr().out)["stages"]
+    assert all("batch_size" not in phase for phase in stages[0]["phases"])  # the shared plain base
+    later = [phase for stage in stages[1:] for phase in stage["phases"]]
+    assert len(later) == 6 and all(phase["batch_size"] == 32 for phase in later)
+    assert all(phase.batch_size is None for phase in LifelongPRPlus({}, TrainConfig()).phases(1))
 
 
 SHORT = ["method.prompt_epochs=1", "method.backbone_epochs=1"]  # the recipe's 40 + 40
@@ -214,7 +227,8 @@ def test_switched_off_it_is_the_faithful_method(tiny_two_env, tmp_path):
 def test_int8_memory_holds_more_pairs_in_the_same_bytes(tiny_two_env, tmp_path):
     out = tmp_path / "plus"
     assert main(run_arguments(tiny_two_env, "lifelongpr-plus", out,
-                              extra=SHORT + ["method.infonce_weight=0.5", "memory.k_total=4"])
+                              extra=SHORT + ["method.infonce_weight=0.5", "memory.k_total=4",
+                                             "method.later_batch_size=12"])
                 + ["--quiet"]) == 0
     results = _results(out)
     memory = results["plan"]["memory"]
@@ -226,3 +240,6 @@ def test_int8_memory_holds_more_pairs_in_the_same_bytes(tiny_two_env, tmp_path):
     logged = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
     assert any("infonce" in row for row in logged if row.get("stage") == 1)
     assert not any("infonce" in row for row in logged if row.get("stage") == 0)  # the shared base
+    # the later stage trains in its own batch, the first in the shared one
+    assert {row["batch_size"] for row in logged if row.get("stage") == 1} == {12}
+    assert {row["batch_size"] for row in logged if row.get("stage") == 0} == {8}

@@ -15,7 +15,7 @@ def add_run_arguments(parser: argparse.ArgumentParser, method: bool = True) -> N
                         help="folder the protocol's paths are relative to (default: the protocol's own)")
     parser.add_argument("--backbone", default="minkloc3d", help="pointnetvlad | minkloc3d | patchaugnet")
     if method:
-        parser.add_argument("--method", default="ft", help="ft | incloud | ccl | joint | lifelongpr")
+        parser.add_argument("--method", default="ft", help="ft | incloud | ccl | joint | lifelongpr | lifelongpr-plus")
     parser.add_argument("--out", required=True, help="run directory")
     parser.add_argument("--config", default=None,
                         help="an experiment YAML merged over the method's defaults (a path, or a "

@@ -12,7 +12,7 @@ import json
 def add_arguments(parser) -> None:
     parser.add_argument("--protocol", required=True,
                         help="protocol YAML (a path, or a shipped name such as seq1)")
-    parser.add_argument("--method", default="ft", help="ft | incloud | ccl | joint | lifelongpr")
+    parser.add_argument("--method", default="ft", help="ft | incloud | ccl | joint | lifelongpr | lifelongpr-plus")
     parser.add_argument("--backbone", default="minkloc3d", help="pointnetvlad | minkloc3d | patchaugnet")
     parser.add_argument("--config", default=None,
                         help="an experiment YAML merged over the method's defaults (a path, or a "

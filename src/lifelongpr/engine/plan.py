@@ -57,7 +57,8 @@ def plan_summary(plan: dict) -> str:
             lr = phase["lr"]
             rate = ", ".join(f"{k} {v:g}" for k, v in lr.items()) if isinstance(lr, dict) else f"{lr:g}"
             drops = f" x{phase['lr_gamma']:g} at {phase['milestones']}" if phase["milestones"] else ""
-            parts.append(f"{phase['name']} {phase['epochs']} ep {phase['optimizer']} lr {rate}{drops} "
+            batch = f" batch {phase['batch_size']}" if "batch_size" in phase else ""
+            parts.append(f"{phase['name']} {phase['epochs']} ep {phase['optimizer']} lr {rate}{drops}{batch} "
                          f"[{phase['trainable']}{', prompt' if phase['use_prompt'] else ''}]")
         lines.append(f"  stage {stage['stage']} {stage['environment']}: " + "; ".join(parts))
     memory = plan["memory"]

@@ -96,6 +96,13 @@ class LifelongRun:
                               f"use at most {cfg.train.batch_size} processes or a larger batch")
         self.precision = resolve_precision(cfg.train.precision, self.device)
         self.strategy = create_strategy(cfg)
+        if self.dist.active:  # a phase with a batch of its own (lifelongpr-plus's later stages)
+            for stage in (0, 1):
+                for phase in self.strategy.phases(stage):
+                    if phase.batch_size is not None and phase.batch_size < self.dist.world_size:
+                        raise ConfigError(f"phase {phase.name!r} of stage {stage}: its batch of "
+                                          f"{phase.batch_size} clouds is smaller than the "
+                                          f"{self.dist.world_size} processes")
         self.config_dict = to_dict(cfg)
         self.plan = training_plan(cfg, self.protocol.names, self.protocol.name, self.strategy)
         self._data_fingerprint: dict | None = None     # read once, when first needed

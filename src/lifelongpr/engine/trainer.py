@@ -143,8 +143,10 @@ class Trainer:
         optimizer = build_optimizer(groups, phase)
         scheduler = torch.optim.lr_scheduler.MultiStepLR(optimizer, milestones=phase.milestones,
                                                          gamma=phase.lr_gamma)
-        expansion = BatchExpansion(initial=self.cfg.batch_size, limit=self.cfg.batch_size_limit,
-                                   rate=self.cfg.batch_expansion_rate,
+        # a phase's own batch is fixed: initial and limit alike, so the expansion never moves it
+        initial, limit = ((phase.batch_size, phase.batch_size) if phase.batch_size is not None
+                          else (self.cfg.batch_size, self.cfg.batch_size_limit))
+        expansion = BatchExpansion(initial=initial, limit=limit, rate=self.cfg.batch_expansion_rate,
                                    threshold=self.cfg.batch_expansion_threshold)
         start_epoch = 0
         if state is not None:

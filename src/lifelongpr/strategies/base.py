@@ -44,6 +44,8 @@ class Phase:
     trainable: str = "all"  # all | backbone | prompt
     use_prompt: bool = False
     keys: dict[str, str] = field(default_factory=dict)
+    # clouds a batch, fixed for the phase; None: the ``train`` settings' batch and its expansion
+    batch_size: int | None = None
 
     def to_plan(self) -> dict:
         """The phase as ``lifelongpr plan`` prints it."""
@@ -54,6 +56,8 @@ class Phase:
                 "trainable": self.trainable, "use_prompt": self.use_prompt}
         if self.optimizer == "sgd":
             plan["momentum"] = self.momentum
+        if self.batch_size is not None:
+            plan["batch_size"] = self.batch_size
         return plan
 
 

@@ -19,6 +19,14 @@ can be switched back to the faithful behaviour, so its parts can be measured one
   own suggestion ("employing contrastive learning, similar to CCL") at the cost of one similarity
   matrix per batch. From the second stage on: the first stage stays the plain base model that
   every method starts from.
+- ``later_batch_size``: the clouds of each batch from the second stage on (0: the ``train``
+  settings' batch, the faithful one). An epoch is still one pass over the new environment with
+  half of each batch replayed, so the samples an epoch trains on, and with them the compute in
+  epochs x samples, stay the faithful ones; the batch is fewer, larger steps, with more
+  negatives for the triplet mining and the InfoNCE term (CCL, which batches 32 clouds, learned
+  each new domain much further on synth-seq1 than in batches of 8: docs/results.md). The first
+  stage keeps the shared batch, so the variant still starts from the plain base every method
+  shares.
 - ``teacher_prompt`` (the faithful method's setting): the teacher runs with its prompt.
 - ``prompt_pool``: one prompt module per environment instead of one for all
   (:mod:`lifelongpr.models.prompt_pool`): stage t trains a fresh module of its own (zero output at
@@ -34,6 +42,7 @@ Nothing here uses test data or environment labels at inference.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import typing
 from dataclasses import dataclass
@@ -61,6 +70,7 @@ class LifelongPRPlus(LifelongPR):
         infonce_weight: float = 0.0
         infonce_temperature: float = 0.1
         prompt_pool: bool = False
+        later_batch_size: int = 0  # 0: the train settings' batch from the second stage on too
 
     def __init__(self, params: dict, train_cfg) -> None:
         super().__init__(params, train_cfg)
@@ -74,6 +84,10 @@ class LifelongPRPlus(LifelongPR):
         if not (p.infonce_temperature > 0 and math.isfinite(p.infonce_temperature)):
             raise ConfigError(f"method.infonce_temperature: expected a finite temperature > 0, got "
                               f"{p.infonce_temperature!r}")
+        if isinstance(p.later_batch_size, bool) or not isinstance(p.later_batch_size, int) or \
+                p.later_batch_size < 0 or p.later_batch_size == 1:
+            raise ConfigError(f"method.later_batch_size: expected 0 (the train settings' batch) or "
+                              f"at least 2 clouds, got {p.later_batch_size!r}")
         if p.prompt_pool and not p.prompt:
             raise ConfigError("method.prompt_pool: a pool of prompts needs method.prompt=true")
         # the first environment's training signatures, kept until the pool exists (stage 1)
@@ -96,6 +110,13 @@ class LifelongPRPlus(LifelongPR):
                               + (f"; method.prompt_pool's keys take {keys}" if keys else "") + ")")
         used = memory_bytes(pairs, p.replay_storage, POINTS_PER_SUBMAP, descriptor_dim) + keys
         return MemoryLayout(pairs, p.replay_storage, used)
+
+    def phases(self, stage: int) -> list[Phase]:
+        phases = super().phases(stage)
+        size = self.params.later_batch_size
+        if stage == 0 or not size:  # the first stage is the plain one every method shares
+            return phases
+        return [dataclasses.replace(phase, batch_size=size) for phase in phases]
 
     def check_environments(self, names: list[str]) -> None:
         if self.params.prompt_pool:  # the pool names an entry after each environment

@@ -24,6 +24,7 @@ method:
   infonce_weight: 0.0       # an in-batch InfoNCE term beside the triplet loss (0: off)
   infonce_temperature: 0.1
   prompt_pool: false        # one prompt module per environment, routed by keys (true: on)
+  later_batch_size: 0       # clouds a batch from the second stage on (0: the train settings')
 memory:
   k_total: 256
   select: greedy
