@@ -1,10 +1,19 @@
 # Sourced by the lifelongpr-plus batches (plus.sh on the test protocols, plus_validation.sh on the
 # validation split): the rows they know, so that a row means the same run in both.
 #   plus_row_settings ROW   prints the row's --set overrides, one a word, on top of the shipped
-#                           lifelongpr-plus settings (exit 2 for an unknown row)
+#                           lifelongpr-plus settings (exit 2 for an unknown row); a row of
+#                           parts joined by "+" (plus-b32+plus-infonce-0.3) takes every part's
 #   plus_row_method ROW     prints the method the row runs
 #   plus_check_rows ROWS    stops the batch (exit 2) at an unknown row, before any run
 plus_row_settings() {
+  local part
+  if [[ $1 == *+* ]]; then  # a combination of the variant's rows (never the faithful one)
+    for part in ${1//+/ }; do
+      if [ "$part" = lifelongpr ]; then echo "plus rows: $1 combines the faithful row" >&2; return 2; fi
+      plus_row_settings "$part" || return 2
+    done
+    return 0
+  fi
   case $1 in
     lifelongpr) ;;                                               # the faithful method (--method lifelongpr)
     plus) ;;                                                     # int8 replay: 3.75x the pairs (120 for 32)

@@ -264,11 +264,27 @@ def test_every_sweep_runs_through_the_job_slots_and_reports_last(tmp_path):
 
 
 @pytest.mark.parametrize("script, args", [("plus.sh", ["0", "synth-seq2", "plus nonsense"]),
-                                          ("plus_validation.sh", ["0", "lifelongpr nonsense"])])
+                                          ("plus_validation.sh", ["0", "lifelongpr nonsense"]),
+                                          ("plus_validation.sh", ["0", "lifelongpr plus-b32+nonsense"])])
 def test_an_unknown_plus_row_stops_the_batch_before_any_run(tmp_path, script, args):
     done, calls = _batch(tmp_path, script, [str(tmp_path / "out"), *args])
     assert done.returncode == 2 and "unknown row nonsense" in done.stderr
     assert not [c for c in calls if c.startswith("run ")]
+
+
+def test_a_row_of_parts_joined_by_plus_takes_every_parts_overrides(tmp_path):
+    done, calls = _batch(tmp_path, "plus_validation.sh",
+                         [str(tmp_path / "val"), "0", "lifelongpr plus-b32+plus-infonce-0.3"])
+    assert done.returncode == 0, done.stderr
+    combined = next(c for c in calls if c.startswith("run ") and "plus-b32+plus-infonce-0.3-seed0" in c)
+    assert "--method lifelongpr-plus " in combined
+    for override in ("method.later_batch_size=32", "method.infonce_weight=0.3",
+                     "name=plus-b32+plus-infonce-0.3"):
+        assert f"--set {override}" in combined
+    # the faithful row is no part: a combination of it would not be the variant
+    done, calls = _batch(tmp_path, "plus_validation.sh", [str(tmp_path / "val2"), "0", "lifelongpr lifelongpr+plus-b32"])
+    assert done.returncode == 2 and "combines the faithful row" in done.stderr
+    assert not [c for c in calls if c.startswith("run ") and "val2" in c]
 
 
 def test_the_validation_rows_run_on_the_split_as_the_test_batch_runs_them(tmp_path):
