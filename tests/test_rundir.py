@@ -1,14 +1,18 @@
 """One process per run directory, and commands that refuse before they write anything."""
 
+import json
+import logging
 import os
 import signal
 import subprocess
 import sys
+import threading
 from pathlib import Path
 
 import pytest
 
 from lifelongpr.cli import main
+from lifelongpr.errors import ConfigError
 from lifelongpr.lock import RunDirectoryBusy, RunDirectoryLock
 
 FAST = ["train.epochs=1", "train.milestones=[]", "train.batch_size=8", "train.batch_size_limit=8",
@@ -151,3 +155,72 @@ def test_the_corrected_command_is_accepted_after_a_refusal(protocol, tmp_path, c
     assert not out.exists()
     assert main(_run(protocol, out)) == 0
     assert (out / "results.json").is_file()
+
+
+class _Waiting(logging.Handler):
+    """Sets ``event`` when the lock says it waits for another process."""
+
+    def __init__(self):
+        super().__init__(logging.WARNING)
+        self.event = threading.Event()
+        self.messages = []
+
+    def emit(self, record):
+        self.messages.append(record.getMessage())
+        if "waiting for it" in record.getMessage():
+            self.event.set()
+
+
+def _generate_beside(holder_folder: Path, before_release=None):
+    """Generate tiny oxford-like into ``holder_folder`` while a child holds its lock; the holder is
+    killed once the generate waits (after ``before_release``). Returns what it returned or raised
+    and the lock's messages."""
+    from lifelongpr.data.synth import generate_domain
+
+    waiting = _Waiting()
+    logger = logging.getLogger("lifelongpr.lock")
+    logger.addHandler(waiting)
+    outcome = {}
+
+    def generate():
+        try:
+            outcome["summary"] = generate_domain("oxford-like", holder_folder, "tiny", 0, progress=False)
+        except Exception as exc:  # handed to the test thread
+            outcome["error"] = exc
+
+    holder = _hold(holder_folder)
+    worker = threading.Thread(target=generate)
+    try:
+        worker.start()
+        assert waiting.event.wait(120), "the second generate never said it waits"
+        assert worker.is_alive() and not (holder_folder / "oxford-like").exists()  # blocked, wrote nothing
+        if before_release is not None:
+            before_release()
+    finally:
+        holder.send_signal(signal.SIGKILL)
+        holder.wait()
+        worker.join(300)
+        logger.removeHandler(waiting)
+    assert not worker.is_alive()
+    return outcome, waiting.messages
+
+
+def test_a_second_generate_waits_for_the_first_and_then_writes(tmp_path):
+    outcome, messages = _generate_beside(tmp_path / "data")
+    assert "error" not in outcome, outcome
+    assert outcome["summary"]["written"] == outcome["summary"]["submaps"] > 0
+    assert any(str(tmp_path / "data") in m and "pid" in m for m in messages)
+
+
+def test_a_generate_that_waited_refuses_a_folder_begun_with_another_seed(tmp_path):
+    from lifelongpr.data.synth.generate import _manifest, plan_domain
+
+    data = tmp_path / "data"
+
+    def begin_another_seed():  # what the process it waited for could have written
+        (data / "oxford-like").mkdir()
+        (data / "oxford-like" / "synth.json").write_text(json.dumps(_manifest(plan_domain("oxford-like", "tiny", 1))))
+
+    outcome, _ = _generate_beside(data, begin_another_seed)
+    assert isinstance(outcome.get("error"), ConfigError) and "synth.json" in str(outcome["error"])
+    assert sorted(p.name for p in (data / "oxford-like").iterdir()) == ["synth.json"]  # nothing added

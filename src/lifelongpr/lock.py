@@ -8,6 +8,7 @@ behind and records the last holder's pid, which a refused second process names.
 from __future__ import annotations
 
 import contextlib
+import logging
 import os
 from pathlib import Path
 from typing import Iterator
@@ -15,6 +16,8 @@ from typing import Iterator
 from .errors import LifelongPRError
 
 LOCK_FILE = ".lock"
+
+log = logging.getLogger(__name__)
 
 
 class RunDirectoryBusy(LifelongPRError):
@@ -30,14 +33,15 @@ def _holder_pid(path: Path) -> str:
 
 
 class RunDirectoryLock:
-    """An exclusive, non-blocking lock on a run directory (created if missing)."""
+    """An exclusive lock on a run directory (created if missing): refused at once when held, or,
+    with ``acquire(wait=True)``, waited for."""
 
     def __init__(self, directory: str | Path) -> None:
         self.directory = Path(directory)
         self.path = self.directory / LOCK_FILE
         self._fd: int | None = None
 
-    def acquire(self) -> None:
+    def acquire(self, wait: bool = False) -> None:
         import fcntl
 
         if self._fd is not None:
@@ -45,7 +49,14 @@ class RunDirectoryLock:
         self.directory.mkdir(parents=True, exist_ok=True)
         fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
         try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                if not wait:
+                    raise
+                log.warning("%s: in use by another lifelongpr process (pid %s, lock %s); waiting for it "
+                            "to finish", self.directory, _holder_pid(self.path), self.path)
+                fcntl.flock(fd, fcntl.LOCK_EX)
         except BlockingIOError:
             os.close(fd)
             raise RunDirectoryBusy(
@@ -68,10 +79,11 @@ class RunDirectoryLock:
 
 
 @contextlib.contextmanager
-def hold_run_directory(directory: str | Path) -> Iterator[RunDirectoryLock]:
-    """Hold ``directory``'s lock for the ``with`` block; a held directory raises at once."""
+def hold_run_directory(directory: str | Path, wait: bool = False) -> Iterator[RunDirectoryLock]:
+    """Hold ``directory``'s lock for the ``with`` block; a held directory raises at once, or with
+    ``wait`` is waited for (logging a warning that names the holder)."""
     lock = RunDirectoryLock(directory)
-    lock.acquire()
+    lock.acquire(wait)
     try:
         yield lock
     finally:

@@ -410,7 +410,9 @@ def generate_domain(name: str, out, scale="tiny", seed: int = 0, *, caster: str 
     _check_manifest(root, _manifest(plan))
     with contextlib.ExitStack() as held:
         if _bar is None:  # (generate_protocol holds the folder for all its domains)
-            held.enter_context(hold_run_directory(out))
+            held.enter_context(hold_run_directory(out, wait=True))
+            # a process it waited for may have begun this folder with another seed or scale
+            _check_manifest(root, _manifest(plan))
         # what a killed predecessor was writing when it died (safe: no one else writes here now)
         remove_stale_temporaries(root, recursive=True)
         return _generate_domain(plan, name, out, root, seed, caster, preview, write_protocol_file, _bar,
@@ -469,9 +471,12 @@ def generate_protocol(name: str, out, scale="small", seed: int = 0, *, caster: s
     out = Path(out)
     _check_out(out)
     _check_caster(caster)
-    for d in domains:  # a later domain's folder of another seed or scale is refused up front
-        plan = plan_domain(d, sizes, seed)
-        _check_manifest(out / plan.spec.name, _manifest(plan))
+    def check_manifests():  # a later domain's folder of another seed or scale is refused up front
+        for d in domains:
+            plan = plan_domain(d, sizes, seed)
+            _check_manifest(out / plan.spec.name, _manifest(plan))
+
+    check_manifests()
     plans_total = 0
     for d in domains:
         spec = get_domain(d)
@@ -479,7 +484,11 @@ def generate_protocol(name: str, out, scale="small", seed: int = 0, *, caster: s
         runs_test = (sizes["single_runs"] * sizes["single_submaps"] if spec.mode == "single-session"
                      else sizes["test_runs"] * sizes["test_submaps"] * max(1, len(spec.test_areas)))
         plans_total += runs_train + runs_test
-    with hold_run_directory(out):
+    # A data folder is shared by every batch that needs it, and generation resumes (finished
+    # submaps are skipped): a second generate waits for the first and then finds its work done,
+    # where a run directory's lock refuses a second writer.
+    with hold_run_directory(out, wait=True):
+        check_manifests()  # again: the process waited for may have begun another seed or scale
         return _generate_protocol(name, out, domains, sizes, seed, caster, preview, progress, plans_total)
 
 
