@@ -30,6 +30,9 @@ plus_row_settings() {
     # batches of 32 clouds from the second stage on (16 pairs, 8 of them replayed), CCL's batch
     plus-b32) echo "method.later_batch_size=32" ;;
     plus-infonce-*) echo "method.infonce_weight=${1#plus-infonce-}" ;;  # weight W, chosen on the validation split
+    # the backbone phase's learning rate R (the paper's 2e-4): how far a new domain is learned in
+    # the backbone's 6 epochs, at the faithful method's compute
+    plus-blr-*) echo "method.backbone_lr=${1#plus-blr-}" ;;
     *) echo "plus rows: unknown row $1" >&2; return 2 ;;
   esac
 }

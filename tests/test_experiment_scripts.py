@@ -273,13 +273,13 @@ def test_an_unknown_plus_row_stops_the_batch_before_any_run(tmp_path, script, ar
 
 
 def test_a_row_of_parts_joined_by_plus_takes_every_parts_overrides(tmp_path):
-    done, calls = _batch(tmp_path, "plus_validation.sh",
-                         [str(tmp_path / "val"), "0", "lifelongpr plus-b32+plus-infonce-0.3"])
+    row = "plus-b32+plus-infonce-0.3+plus-blr-0.001"
+    done, calls = _batch(tmp_path, "plus_validation.sh", [str(tmp_path / "val"), "0", f"lifelongpr {row}"])
     assert done.returncode == 0, done.stderr
-    combined = next(c for c in calls if c.startswith("run ") and "plus-b32+plus-infonce-0.3-seed0" in c)
+    combined = next(c for c in calls if c.startswith("run ") and f"{row}-seed0" in c)
     assert "--method lifelongpr-plus " in combined
-    for override in ("method.later_batch_size=32", "method.infonce_weight=0.3",
-                     "name=plus-b32+plus-infonce-0.3"):
+    for override in ("method.later_batch_size=32", "method.infonce_weight=0.3", "method.backbone_lr=0.001",
+                     f"name={row}"):
         assert f"--set {override}" in combined
     # the faithful row is no part: a combination of it would not be the variant
     done, calls = _batch(tmp_path, "plus_validation.sh", [str(tmp_path / "val2"), "0", "lifelongpr lifelongpr+plus-b32"])
