@@ -33,6 +33,10 @@ plus_row_settings() {
     # the backbone phase's learning rate R (the paper's 2e-4): how far a new domain is learned in
     # the backbone's 6 epochs, at the faithful method's compute
     plus-blr-*) echo "method.backbone_lr=${1#plus-blr-}" ;;
+    # prompt and backbone trained together for the two phases' 80 epochs (one phase, each at its
+    # two-stage rate): the same epochs x samples, but the backbone learns through all of them; on
+    # MinkLoc3D the frozen-backbone prompt phase moves the descriptors little (Table 5's reading)
+    plus-one-stage) echo "method.training_strategy=one-stage method.epochs=80" ;;
     *) echo "plus rows: unknown row $1" >&2; return 2 ;;
   esac
 }

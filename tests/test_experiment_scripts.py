@@ -459,3 +459,25 @@ def test_plus_runs_the_faithful_method_from_its_rows_base_and_reports_it_with_th
     # not the head-to-head's faithful runs: this batch has its own, of the same label and seeds
     assert str(h2h / "synth-seq2" / "lifelongpr-seed0") not in report
 
+
+
+
+def _plan_of_later_stage(sets, capsys):
+    from lifelongpr.cli import main
+
+    args = ["plan", "--protocol", "synth-seq2", "--method", "lifelongpr-plus", "--config", "small"]
+    for item in sets:
+        args += ["--set", item]
+    assert main(args) == 0
+    return json.loads(capsys.readouterr().out)["stages"][1]["phases"]
+
+
+def test_the_one_stage_row_trains_the_two_phases_epochs_in_one(capsys):
+    # the faithful two-stage's 40 + 40 epochs as one phase: the same epochs x samples
+    script = Path(__file__).resolve().parents[1] / "experiments" / "plus_rows.sh"
+    done = subprocess.run(["bash", "-c", f'. "{script}"; plus_row_settings plus-one-stage'],
+                          capture_output=True, text=True, check=True)
+    one_stage = _plan_of_later_stage(done.stdout.split(), capsys)
+    two_stage = _plan_of_later_stage([], capsys)
+    assert [phase["trainable"] for phase in one_stage] == ["all"]
+    assert one_stage[0]["epochs"] == sum(phase["epochs"] for phase in two_stage) == 12
