@@ -460,8 +460,6 @@ def test_plus_runs_the_faithful_method_from_its_rows_base_and_reports_it_with_th
     assert str(h2h / "synth-seq2" / "lifelongpr-seed0") not in report
 
 
-
-
 def _plan_of_later_stage(sets, capsys):
     from lifelongpr.cli import main
 
@@ -474,8 +472,7 @@ def _plan_of_later_stage(sets, capsys):
 
 def test_the_one_stage_row_trains_the_two_phases_epochs_in_one(capsys):
     # the faithful two-stage's 40 + 40 epochs as one phase: the same epochs x samples
-    script = Path(__file__).resolve().parents[1] / "experiments" / "plus_rows.sh"
-    done = subprocess.run(["bash", "-c", f'. "{script}"; plus_row_settings plus-one-stage'],
+    done = subprocess.run(["bash", "-c", f'. "{SCRIPT.with_name("plus_rows.sh")}"; plus_row_settings plus-one-stage'],
                           capture_output=True, text=True, check=True)
     one_stage = _plan_of_later_stage(done.stdout.split(), capsys)
     two_stage = _plan_of_later_stage([], capsys)
