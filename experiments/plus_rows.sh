@@ -1,21 +1,38 @@
 # Sourced by the lifelongpr-plus batches (plus.sh on the test protocols, plus_validation.sh on the
-# validation split): the rows they know, so that a row means the same run in both.
-#   plus_row_settings ROW   prints the row's --set overrides, one a word, on top of the shipped
-#                           lifelongpr-plus settings (exit 2 for an unknown row); a row of
-#                           parts joined by "+" (plus-b32+plus-infonce-0.3) takes every part's
+# validation split): the rows they know, so that a row means the same run in both, and the same
+# run before and after the screen chose what lifelongpr-plus ships.
+#   plus_row_settings ROW   prints the row's --set overrides, one a word: nothing for the two
+#                           methods as they ship (`lifelongpr`, `lifelongpr-plus`); for a row of
+#                           the screen, its base (below) and then the row's part, or every part of
+#                           a row joined by "+" (plus-b32+plus-infonce-0.3); exit 2 for an unknown row
 #   plus_row_method ROW     prints the method the row runs
 #   plus_check_rows ROWS    stops the batch (exit 2) at an unknown row, before any run
+# The screen's base: lifelongpr-plus as the screen began, int8 replay and every other setting the
+# faithful method's. The screen's rows are written on it rather than on the shipped settings, which
+# the screen itself chose: written on those, its finished rows would name other runs afterwards.
+PLUS_SCREEN_BASE="method.replay_storage=int8 method.later_batch_size=0 method.infonce_weight=0.0"
 plus_row_settings() {
+  case $1 in
+    lifelongpr|lifelongpr-plus) return 0 ;;  # the faithful method, and the variant as it ships
+  esac
+  plus_row_parts "$1" > /dev/null || return 2
+  echo "$PLUS_SCREEN_BASE"
+  plus_row_parts "$1"
+}
+# The overrides of a screen row's parts, on top of the screen's base.
+plus_row_parts() {
   local part
-  if [[ $1 == *+* ]]; then  # a combination of the variant's rows (never the faithful one)
+  if [[ $1 == *+* ]]; then  # a combination of the screen's rows (never a method's own row)
     for part in ${1//+/ }; do
-      if [ "$part" = lifelongpr ]; then echo "plus rows: $1 combines the faithful row" >&2; return 2; fi
-      plus_row_settings "$part" || return 2
+      case $part in
+        lifelongpr) echo "plus rows: $1 combines the faithful row" >&2; return 2 ;;
+        lifelongpr-plus) echo "plus rows: $1 combines the shipped variant's row" >&2; return 2 ;;
+      esac
+      plus_row_parts "$part" || return 2
     done
     return 0
   fi
   case $1 in
-    lifelongpr) ;;                                               # the faithful method (--method lifelongpr)
     plus) ;;                                                     # int8 replay: 3.75x the pairs (120 for 32)
     plus-float16) echo "method.replay_storage=float16" ;;        # 1.94x the pairs (62 for 32)
     plus-float32) echo "method.replay_storage=float32" ;;        # the faithful memory (a check)

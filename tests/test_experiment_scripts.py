@@ -478,3 +478,37 @@ def test_the_one_stage_row_trains_the_two_phases_epochs_in_one(capsys):
     two_stage = _plan_of_later_stage([], capsys)
     assert [phase["trainable"] for phase in one_stage] == ["all"]
     assert one_stage[0]["epochs"] == sum(phase["epochs"] for phase in two_stage) == 12
+
+
+def _plus_row(row: str) -> subprocess.CompletedProcess:
+    return subprocess.run(["bash", "-c", f'. "{SCRIPT.with_name("plus_rows.sh")}"; plus_row_settings "{row}"'],
+                          capture_output=True, text=True)
+
+
+def _row_settings(row: str) -> list[str]:
+    done = _plus_row(row)
+    assert done.returncode == 0, done.stderr
+    return done.stdout.split()
+
+
+def test_the_screens_rows_mean_the_same_runs_whatever_the_variant_ships():
+    from lifelongpr.config import build_run_config
+
+    # the two methods' own rows run them as they ship
+    assert _row_settings("lifelongpr") == _row_settings("lifelongpr-plus") == []
+
+    def method_of(row):
+        cfg = build_run_config("synth-seq2", "lifelongpr-plus", overrides=_row_settings(row), config="small")
+        return cfg.method
+
+    # `plus` is the screen's base, int8 replay with every other setting the faithful method's,
+    # pinned against the shipped defaults the screen chose
+    base = method_of("plus")
+    assert (base["replay_storage"], base["later_batch_size"], base["infonce_weight"]) == ("int8", 0, 0.0)
+    # a part goes on top of the base, and a combination takes every part's
+    combined = method_of("plus-float32+plus-b32+plus-infonce-0.3")
+    assert (combined["replay_storage"], combined["later_batch_size"], combined["infonce_weight"]) == \
+        ("float32", 32, 0.3)
+    for row in ("lifelongpr-plus+plus-b32", "plus-b32+lifelongpr"):
+        done = _plus_row(row)
+        assert done.returncode == 2 and "combines" in done.stderr
