@@ -197,6 +197,11 @@ def test_shipped_settings_are_the_faithful_methods_plus_its_own():
            "prompt_pool", "later_batch_size"}
     assert {k: v for k, v in plus["method"].items() if k not in own} == \
         {k: v for k, v in faithful["method"].items() if k != "name"}
+    # the file and the strategy's defaults agree; the values are the validation screen's choice
+    # (docs/results.md): int8 replay, batches of 32 from the second stage on, InfoNCE at 0.3
+    defaults = LifelongPRPlus({}, TrainConfig()).params
+    assert {k: plus["method"][k] for k in own} == {k: getattr(defaults, k) for k in own}
+    assert (defaults.replay_storage, defaults.later_batch_size, defaults.infonce_weight) == ("int8", 32, 0.3)
 
 
 def test_the_later_batch_changes_the_later_stages_only(capsys):
@@ -206,10 +211,14 @@ def test_the_later_batch_changes_the_later_stages_only(capsys):
     assert all("batch_size" not in phase for phase in stages[0]["phases"])  # the shared plain base
     later = [phase for stage in stages[1:] for phase in stage["phases"]]
     assert len(later) == 6 and all(phase["batch_size"] == 32 for phase in later)
-    assert all(phase.batch_size is None for phase in LifelongPRPlus({}, TrainConfig()).phases(1))
+    # 32 is the shipped value; 0 gives the later stages the train settings' batch, the faithful one
+    assert all(phase.batch_size == 32 for phase in LifelongPRPlus({}, TrainConfig()).phases(1))
+    assert all(phase.batch_size is None for phase in LifelongPRPlus({"later_batch_size": 0}, TrainConfig()).phases(1))
 
 
 SHORT = ["method.prompt_epochs=1", "method.backbone_epochs=1"]  # the recipe's 40 + 40
+# the shipped parts switched back to the faithful method's settings
+SWITCHED_OFF = ["method.replay_storage=float32", "method.later_batch_size=0", "method.infonce_weight=0"]
 
 
 def _results(out):
@@ -220,7 +229,7 @@ def test_switched_off_it_is_the_faithful_method(tiny_two_env, tmp_path):
     faithful, plus = tmp_path / "faithful", tmp_path / "plus"
     assert main(run_arguments(tiny_two_env, "lifelongpr", faithful, extra=SHORT) + ["--quiet"]) == 0
     assert main(run_arguments(tiny_two_env, "lifelongpr-plus", plus,
-                              extra=SHORT + ["method.replay_storage=float32"]) + ["--quiet"]) == 0
+                              extra=SHORT + SWITCHED_OFF) + ["--quiet"]) == 0
     assert _results(plus)["recall_matrix"] == _results(faithful)["recall_matrix"]
 
 

@@ -1,8 +1,12 @@
-"""lifelongpr-plus: LifelongPR with more replay in the same bytes and an in-batch InfoNCE term.
+"""lifelongpr-plus: LifelongPR with more replay in the same bytes, larger later batches and an
+in-batch InfoNCE term.
 
 Everything of the faithful method (:mod:`.lifelongpr`: replay selection, prompt, two-stage
 training, distillation) is kept; the variant changes only what its settings name, each of which
-can be switched back to the faithful behaviour, so its parts can be measured one at a time:
+can be switched back to the faithful behaviour, so its parts can be measured one at a time. It
+ships int8 replay, batches of 32 from the second stage on and InfoNCE at weight 0.3: the row of
+the validation screen (experiments/plus_validation.sh, docs/results.md) with the highest mean
+mR@1 of those that qualified, by a rule set before the screen's last rows ran.
 
 - ``replay_storage``: how the memory keeps its clouds (:mod:`lifelongpr.data.cloud_storage`).
   The memory's size in bytes stays the faithful one's, ``memory.k_total`` place pairs of float32
@@ -67,10 +71,10 @@ class LifelongPRPlus(LifelongPR):
         name: str = "lifelongpr-plus"
         replay_storage: typing.Literal["float32", "float16", "int8"] = "int8"
         memory_budget_bytes: int = 0  # 0: memory.k_total pairs of float32 clouds, the faithful size
-        infonce_weight: float = 0.0
+        infonce_weight: float = 0.3  # chosen on the validation split (0: off)
         infonce_temperature: float = 0.1
         prompt_pool: bool = False
-        later_batch_size: int = 0  # 0: the train settings' batch from the second stage on too
+        later_batch_size: int = 32  # 0: the train settings' batch from the second stage on too
 
     def __init__(self, params: dict, train_cfg) -> None:
         super().__init__(params, train_cfg)

@@ -1,6 +1,7 @@
 # lifelongpr-plus: LifelongPR (configs/methods/lifelongpr.yaml, every setting kept) with a replay
-# memory of the same size in bytes that keeps its clouds in int8 (3.75x the place pairs), and an
-# optional in-batch InfoNCE term. Its parts are measured one at a time (docs/results.md).
+# memory of the same size in bytes that keeps its clouds in int8 (3.75x the place pairs), batches
+# of 32 clouds from the second stage on, and an in-batch InfoNCE term at weight 0.3: the parts the
+# validation screen chose (experiments/plus_validation.sh; docs/results.md, "Beyond the paper").
 method:
   name: lifelongpr-plus
   lambda_kd: 110.0
@@ -21,10 +22,13 @@ method:
   # section below are the faithful method's (tests/test_lifelongpr_plus.py keeps them equal)
   replay_storage: int8      # float32 | float16 | int8: how the memory keeps its clouds
   memory_budget_bytes: 0    # 0: memory.k_total place pairs of float32 clouds, the faithful size
-  infonce_weight: 0.0       # an in-batch InfoNCE term beside the triplet loss (0: off)
+  infonce_weight: 0.3       # an in-batch InfoNCE term beside the triplet loss (0: off)
   infonce_temperature: 0.1
   prompt_pool: false        # one prompt module per environment, routed by keys (true: on)
-  later_batch_size: 0       # clouds a batch from the second stage on (0: the train settings')
+  # clouds a batch from the second stage on (0: the train settings'). 32 was chosen on the research
+  # setting, whose batch is 8; on the real protocols it replaces the recipe's growing batch (16 up
+  # to 256) in the later stages with a fixed 32, CCL's release's batch: not measured there
+  later_batch_size: 32
 memory:
   k_total: 256
   select: greedy
