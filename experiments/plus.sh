@@ -1,12 +1,17 @@
 #!/usr/bin/env bash
-# lifelongpr-plus against the faithful method, MinkLoc3D, synth-seq1 and synth-seq2, 5 seeds, and
-# its parts one at a time (the ablation the variant is judged by). The rows of a seed share one
-# plain first stage (experiments/base_model.sh, row_bases: the head-to-head's of that seed where
-# this machine still has it, else the one the first row trains), so they differ only from the
-# second environment on; the first row, `lifelongpr`, is the faithful method itself, run here from
-# that stage rather than taken from the head-to-head, whose first stages were trained on other
-# machine kinds (other models). The report pairs every row with it and with the head-to-head's
-# baselines (their first stages may differ: the report names those seeds). Resumable run by run.
+# lifelongpr-plus against the faithful method, MinkLoc3D, synth-seq1 and synth-seq2, 5 seeds (the
+# default rows), and its parts one at a time (the ablation, 3 seeds on synth-seq2: each row is the
+# shipped variant less one part, rows of experiments/plus_rows.sh):
+#   bash experiments/plus.sh results/plus "0 1 2" synth-seq2 \
+#     "lifelongpr plus-float32+plus-b32+plus-infonce-0.3 plus-infonce-0.3 plus-b32"
+# (float32 replay, the faithful memory; batches of 8 later, the setting's; no InfoNCE). The rows
+# of a seed share one plain first stage (experiments/base_model.sh, row_bases: the head-to-head's
+# of that seed where this machine still has it, else the one the first row trains), so they differ
+# only from the second environment on; the first row, `lifelongpr`, is the faithful method itself,
+# run here from that stage rather than taken from the head-to-head, whose first stages were
+# trained on other machine kinds (other models). The report pairs every row with it and with the
+# head-to-head's baselines (their first stages may differ: the report names those seeds).
+# Resumable run by run.
 #   bash experiments/plus.sh [OUT] [SEEDS] [PROTOCOLS] [ROWS]   (JOBS=N: N runs at once, jobs.sh)
 set -euo pipefail
 . "$(dirname "$0")/base_model.sh"
@@ -15,7 +20,7 @@ set -euo pipefail
 out=${1:-results/plus}
 seeds=${2:-"0 1 2 3 4"}
 protocols=${3:-"synth-seq1 synth-seq2"}
-rows=${4:-"lifelongpr plus plus-float16 plus-teacher-prompt plus-pool pool-float32 plus-forgetting"}
+rows=${4:-"lifelongpr lifelongpr-plus"}
 h2h=${H2H:-results/head_to_head}
 plus_check_rows "$rows"
 read -r first_row _ <<< "$rows"

@@ -512,3 +512,14 @@ def test_the_screens_rows_mean_the_same_runs_whatever_the_variant_ships():
     for row in ("lifelongpr-plus+plus-b32", "plus-b32+lifelongpr"):
         done = _plus_row(row)
         assert done.returncode == 2 and "combines" in done.stderr
+
+
+def test_plus_runs_the_two_methods_as_they_ship_by_default(tmp_path):
+    out = tmp_path / "plus"
+    done, calls = _batch(tmp_path, "plus.sh", [str(out), "0", "synth-seq2"])
+    assert done.returncode == 0, done.stderr
+    runs = {c.split()[1]: c for c in calls if c.startswith("run ")}
+    assert set(runs) == {str(out / "synth-seq2" / f"{row}-seed0") for row in ("lifelongpr", "lifelongpr-plus")}
+    shipped = runs[str(out / "synth-seq2" / "lifelongpr-plus-seed0")]
+    assert "--method lifelongpr-plus " in shipped and "--set name=lifelongpr-plus" in shipped
+    assert "method." not in shipped  # no row setting on top of the shipped ones
