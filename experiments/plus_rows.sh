@@ -15,9 +15,9 @@ plus_row_settings() {
   case $1 in
     lifelongpr|lifelongpr-plus) return 0 ;;  # the faithful method, and the variant as it ships
   esac
-  plus_row_parts "$1" > /dev/null || return 2
-  echo "$PLUS_SCREEN_BASE"
-  plus_row_parts "$1"
+  local parts
+  parts=$(plus_row_parts "$1") || return 2
+  echo "$PLUS_SCREEN_BASE" $parts
 }
 # The overrides of a screen row's parts, on top of the screen's base.
 plus_row_parts() {

@@ -472,9 +472,7 @@ def _plan_of_later_stage(sets, capsys):
 
 def test_the_one_stage_row_trains_the_two_phases_epochs_in_one(capsys):
     # the faithful two-stage's 40 + 40 epochs as one phase: the same epochs x samples
-    done = subprocess.run(["bash", "-c", f'. "{SCRIPT.with_name("plus_rows.sh")}"; plus_row_settings plus-one-stage'],
-                          capture_output=True, text=True, check=True)
-    one_stage = _plan_of_later_stage(done.stdout.split(), capsys)
+    one_stage = _plan_of_later_stage(_row_settings("plus-one-stage"), capsys)
     two_stage = _plan_of_later_stage([], capsys)
     assert [phase["trainable"] for phase in one_stage] == ["all"]
     assert one_stage[0]["epochs"] == sum(phase["epochs"] for phase in two_stage) == 12
