@@ -85,6 +85,61 @@ def test_global_batch_gradients_equal_the_single_process_ones(tmp_path):
         torch.testing.assert_close(got["grad"], model.weight.grad)
 
 
+class _MeanLinear(torch.nn.Module):
+    """A stand-in descriptor model: the mean point of each cloud through a linear map."""
+
+    def __init__(self):
+        super().__init__()
+        torch.manual_seed(0)
+        self.linear = torch.nn.Linear(3, 5)
+
+    def forward(self, clouds):
+        return self.linear(clouds.mean(1))
+
+
+def _cloud_of(path):
+    """A cloud made from its path's number (no file needed)."""
+    import numpy as np
+
+    return np.random.default_rng(int(path)).normal(size=(16, 3)).astype(np.float32)
+
+
+DESCRIBED = [[str(i) for i in range(n)] for n in (7, 4, 1, 0)]  # 4, 2, 1 and 0 batches of 2
+
+
+def _descriptor_share_worker(rank, world, init_file, out_dir):
+    """One rank of a 2-process gloo group describing path lists in shares of batches."""
+    import torch.distributed as dist
+
+    from lifelongpr.engine.describe import compute_descriptors
+
+    dist.init_process_group("gloo", init_method=f"file://{init_file}", rank=rank, world_size=world)
+    ctx = DistributedContext(rank=rank, world_size=world, device=torch.device("cpu"))
+    model = _MeanLinear()
+    got = [compute_descriptors(model, paths, torch.device("cpu"), batch_size=2, reader=_cloud_of,
+                               dist=ctx) for paths in DESCRIBED]
+    torch.save(got, Path(out_dir) / f"described{rank}.pt")
+    dist.barrier()
+    dist.destroy_process_group()
+
+
+def test_shared_descriptors_equal_the_single_process_ones(tmp_path):
+    """Rank r describes batches r, r + 2, ... and every rank gets all of them, in order, equal to
+    the bit to one process's (the same batches of the same clouds)."""
+    from lifelongpr.engine.describe import compute_descriptors
+
+    torch.multiprocessing.spawn(_descriptor_share_worker, args=(2, str(tmp_path / "init"), str(tmp_path)),
+                                nprocs=2, join=True)
+    expected = [compute_descriptors(_MeanLinear(), paths, torch.device("cpu"), batch_size=2,
+                                    reader=_cloud_of) for paths in DESCRIBED]
+    assert [e.shape[0] for e in expected] == [7, 4, 1, 0]
+    for rank in range(2):
+        got = torch.load(tmp_path / f"described{rank}.pt", weights_only=False)
+        for mine, theirs in zip(got, expected):
+            assert mine.dtype == theirs.dtype and mine.shape == theirs.shape
+            assert (mine == theirs).all()
+
+
 def test_bad_launches_are_refused():
     with pytest.raises(ConfigError, match="nccl needs CUDA"):
         distributed.pick_backend("nccl", "cpu")
@@ -115,26 +170,35 @@ def test_python_dash_m_lifelongpr_is_the_cli():
 
 
 @pytest.fixture(scope="module")
-def two_envs(tmp_path_factory):
-    import yaml
-
+def tiny_seq1(tmp_path_factory):
     from lifelongpr.data.synth import generate_protocol
 
     out = tmp_path_factory.mktemp("synth")
-    protocol = Path(generate_protocol("synth-seq1", out, scale="tiny", seed=0, progress=False)["path"])
+    return Path(generate_protocol("synth-seq1", out, scale="tiny", seed=0, progress=False)["path"])
+
+
+def _first_environments(protocol: Path, n: int) -> Path:
+    """A protocol of the first ``n`` environments of ``protocol``, beside it."""
+    import yaml
+
     data = yaml.safe_load(protocol.read_text())
-    data["environments"] = data["environments"][:2]
+    data["environments"] = data["environments"][:n]
     data["data_root"] = str(protocol.parent.resolve())
-    path = out / "two.yaml"
+    path = protocol.parent / f"first{n}.yaml"
     path.write_text(yaml.safe_dump(data))
     return path
 
 
-def _torchrun(protocol, out, extra=(), **popen):
+@pytest.fixture(scope="module")
+def two_envs(tiny_seq1):
+    return _first_environments(tiny_seq1, 2)
+
+
+def _torchrun(protocol, out, extra=(), method="incloud", **popen):
     torchrun = Path(sys.executable).with_name("torchrun")
     launcher = [str(torchrun)] if torchrun.exists() else [sys.executable, "-m", "torch.distributed.run"]
     cmd = launcher + ["--standalone", "--nproc-per-node=2", "-m", "lifelongpr", "run", "--protocol",
-                      str(protocol), "--method", "incloud", "--backbone", "minkloc3d", "--out", str(out),
+                      str(protocol), "--method", method, "--backbone", "minkloc3d", "--out", str(out),
                       "--device", "cpu", "--quiet"]
     for item in FAST + list(extra):
         cmd += ["--set", item]
@@ -164,6 +228,24 @@ def test_torchrun_two_processes_on_tiny_data(ddp_run):
     assert done.stderr.count("training tuples have no negatives") == 2  # oxford's, dcc's
     assert "[rank 1]" not in done.stderr
     assert (out / "model.pt").is_file() and (out / "stage_0.pt").is_file()
+
+
+def test_torchrun_lifelongpr_shares_evaluation_and_replay_features(tiny_seq1, tmp_path):
+    """LifelongPR's greedy selection needs every training submap's descriptor and forgetting by
+    measured forgetting, from the second update on, the stored anchors' as the current model sees
+    them: both are described by the two ranks together, as is evaluation; the anchors just stored
+    are described by rank 0 alone, which alone updates the memory."""
+    out = tmp_path / "run"
+    cmd, env = _torchrun(_first_environments(tiny_seq1, 3), out, method="lifelongpr",
+                         extra=["method.prompt_epochs=2", "method.backbone_epochs=2",
+                                "memory.forget=forgetting"])
+    done = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-3000:]
+    results = json.loads((out / "results.json").read_text())
+    assert results["world_size"] == 2 and results["status"] == "finished"
+    for stage in (0, 1):
+        assert sum(results["stages"][stage]["memory_quotas"].values()) == 8  # memory.k_total
+    assert len(results["recall_matrix"][2]) == 3
 
 
 @pytest.mark.slow

@@ -14,11 +14,14 @@ from .devices import autocast
 def compute_descriptors(model: torch.nn.Module, paths: Sequence[str], device: torch.device,
                         batch_size: int = 32, precision: str = "fp32",
                         reader: Callable | None = None, progress: str | None = None,
-                        cache: dict | None = None) -> np.ndarray:
+                        cache: dict | None = None, dist=None) -> np.ndarray:
     """(len(paths), d) float32 descriptors of the clouds at ``paths`` (model put in eval mode).
 
     ``cache`` (path -> cloud array) avoids re-reading the same files stage after stage. The default
     reader refuses a cloud that is not a benchmark submap (point count, metric scale), naming it.
+    ``dist`` (an active :class:`~.distributed.DistributedContext`) shares the work out: every rank
+    must call with the same paths; rank r describes batches r, r + N, ..., the same batches of the
+    same clouds as one process describes, and every rank gets all the descriptors.
     """
     from ..data.clouds import read_submap
 
@@ -26,8 +29,11 @@ def compute_descriptors(model: torch.nn.Module, paths: Sequence[str], device: to
     was_training = model.training
     model.eval()
     out = []
+    shared = dist is not None and dist.active
     try:
         batches = range(0, len(paths), batch_size)
+        if shared:
+            batches = batches[dist.rank::dist.world_size]
         for start in progress_bar(batches, enabled=progress is not None, desc=progress, leave=False):
             clouds = []
             for path in paths[start:start + batch_size]:
@@ -43,6 +49,11 @@ def compute_descriptors(model: torch.nn.Module, paths: Sequence[str], device: to
             out.append(desc.float().cpu().numpy())
     finally:
         model.train(was_training)
+    if shared:
+        # batch j was described by rank j % N, as that rank's (j // N)-th
+        shares = dist.gather_objects(out)
+        out = [shares[j % dist.world_size][j // dist.world_size]
+               for j in range(sum(len(share) for share in shares))]
     if not out:
         return np.zeros((0, 256), dtype=np.float32)
     return np.concatenate(out, axis=0)

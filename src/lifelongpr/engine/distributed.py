@@ -21,8 +21,11 @@ How a step is shared (where the paper is silent these are this project's choices
   the backbone and the prompt) and would wrap the model the strategies address by attribute.
 - BatchNorm normalises each rank's slice on its own (as DDP without SyncBatchNorm does), so an
   N-process run differs from the single-process run of the same global batch by that alone.
-- Evaluation, replay selection and InfoQ run on rank 0 and are broadcast; only rank 0 writes
-  checkpoints, metrics and results.
+- The descriptors of evaluation and of the replay selection's features are shared out by batch:
+  rank r describes the batches r, r + N, ... of the single-process order (each batch the same
+  clouds as in one process, so the same numbers) and the shares are all-gathered. Recall is then
+  computed on every rank alike; replay selection and InfoQ run on rank 0 and are broadcast; only
+  rank 0 writes checkpoints, metrics and results.
 """
 
 from __future__ import annotations
@@ -66,6 +69,14 @@ class DistributedContext:
         holder = [obj if self.is_main else None]
         dist.broadcast_object_list(holder, src=0)
         return holder[0]
+
+    def gather_objects(self, obj) -> list:
+        """Every rank's ``obj``, in rank order, on every rank (pickled; for descriptor shares)."""
+        if not self.active:
+            return [obj]
+        holder = [None] * self.world_size
+        dist.all_gather_object(holder, obj)
+        return holder
 
     def broadcast_parameters(self, module: torch.nn.Module) -> None:
         """Rank 0's parameters and buffers on every rank (a safety net: they start equal)."""

@@ -74,7 +74,8 @@ class LifelongRun:
                  environments: list[str] | None = None, progress: bool = True,
                  hooks: Sequence = (), dist: DistributedContext | None = None) -> None:
         self.cfg = cfg
-        # a multi-process run (torchrun): rank 0 evaluates, selects and writes; see engine/distributed
+        # a multi-process run (torchrun): every rank describes its share of the evaluation, rank 0
+        # selects the replay and writes; see engine/distributed
         self.dist = dist or DistributedContext()
         self.out = Path(out_dir)
         self.protocol = protocol or load_protocol(cfg.protocol, cfg.data_root or None)
@@ -318,17 +319,21 @@ class LifelongRun:
                                        env.thresholds.negative)
             return tuples_by_env[env.name]
 
+        # evaluation and the replay features are described by every rank together (each its share
+        # of the batches: a collective call, so every rank must make it); `alone` is rank 0's own
+        # work on the memory it alone updates
         def describe(paths, label):
             return compute_descriptors(model, list(paths), self.device, cfg.train.eval_batch_size,
                                        self.precision, progress=label if self.progress else None,
-                                       cache=eval_cache)
+                                       cache=eval_cache, dist=self.dist)
 
-        def describe_stored(paths, label):
+        def describe_stored(paths, label, alone=False):
             # old environments' clouds as the replay memory keeps them (float16 / int8 in
             # lifelongpr-plus): a run has nothing else of an environment it has left
             return compute_descriptors(model, list(paths), self.device, cfg.train.eval_batch_size,
                                        self.precision, reader=StoredReader(read_submap, memory_storage),
-                                       progress=label if self.progress else None)
+                                       progress=label if self.progress else None,
+                                       dist=None if alone else self.dist)
 
         def describe_with(module, paths):
             # float32 whatever the run's precision: what it computes (a prompt pool's keys) must
@@ -398,12 +403,13 @@ class LifelongRun:
             eval_started = time.perf_counter()
             row, one_percent, details = {}, {}, {}
             model.eval()
-            if self.dist.is_main:
-                for e in range(stage + 1):
-                    result = evaluate_environment(describe, envs[e])
-                    row[envs[e].name] = result["recall@1"]
-                    one_percent[envs[e].name] = result["recall@1%"]
-                    details[envs[e].name] = result["sets"]
+            for e in range(stage + 1):
+                result = evaluate_environment(describe, envs[e])
+                row[envs[e].name] = result["recall@1"]
+                one_percent[envs[e].name] = result["recall@1%"]
+                details[envs[e].name] = result["sets"]
+            # every rank computed the same recalls from the same gathered descriptors; rank 0's
+            # are the run's, whatever a platform's float sums might do on another rank
             row, one_percent, details = self.dist.broadcast_object((row, one_percent, details))
             for e in range(stage + 1):
                 matrix[stage][e] = row[envs[e].name]
@@ -416,10 +422,12 @@ class LifelongRun:
                 tuples = tuples_of(stage)
                 features = None
                 current = None
-                if self.dist.is_main and policy.needs_features:
+                if policy.needs_features:
                     features = self._memory_features(describe, [t.path for t in tuples])
-                if self.dist.is_main and policy.needs_current_features:
-                    # the stored anchors as this stage's model sees them: their forgetting
+                if policy.needs_current_features:
+                    # the stored anchors as this stage's model sees them: their forgetting (every
+                    # rank holds the same memory: broadcast after each update, or read from the
+                    # same checkpoint)
                     current = {name: self._memory_features(describe_stored, memory.anchor_paths(name))
                                for name in memory.environments()}
                 rng = np.random.default_rng(derive_seed(cfg.seed, stage, 104729))
@@ -430,7 +438,8 @@ class LifelongRun:
                         # forgetting is measured from the stored form, as it will be measured
                         # later: an int8 cloud's own descriptor, not its file's
                         memory.replace_anchor_features(env.name, self._memory_features(
-                            describe_stored, memory.anchor_paths(env.name)))
+                            lambda paths, label: describe_stored(paths, label, alone=True),
+                            memory.anchor_paths(env.name)))
                 if self.dist.active:
                     memory.load_state_dict(self.dist.broadcast_object(memory.state_dict()))
                 memory_seconds = time.perf_counter() - mem_started
