@@ -85,6 +85,66 @@ def test_global_batch_gradients_equal_the_single_process_ones(tmp_path):
         torch.testing.assert_close(got["grad"], model.weight.grad)
 
 
+def _normed_problem(rows):
+    """Linear -> GlobalBatchNorm1d -> Linear and ``rows`` inputs in pairs, with their masks."""
+    from lifelongpr.models.norm import GlobalBatchNorm1d
+
+    torch.manual_seed(1)
+    model = torch.nn.Sequential(torch.nn.Linear(6, 8), GlobalBatchNorm1d(8, momentum=0.3),
+                                torch.nn.Linear(8, 4))
+    x = torch.randn(rows, 6) + 3.0
+    labels = torch.arange(rows) // 2
+    pos = (labels[:, None] == labels[None]) & ~torch.eye(rows, dtype=torch.bool)
+    return model, x, pos, labels[:, None] != labels[None]
+
+
+def _normed_batch_worker(rank, world, init_file, out_dir):
+    """One rank: the triplet loss of a BatchNorm model over global batches of 10 and 7 rows (shares
+    5 / 5 and 4 / 3), two steps' running statistics."""
+    import torch.distributed as dist
+
+    from lifelongpr.losses.triplet import BatchHardTripletLoss
+
+    dist.init_process_group("gloo", init_method=f"file://{init_file}", rank=rank, world_size=world)
+    ctx = DistributedContext(rank=rank, world_size=world, device=torch.device("cpu"))
+    got = {}
+    for rows in (10, 7):
+        model, x, pos, neg = _normed_problem(rows)
+        with distributed.split_batches(ctx):
+            emb = distributed.batch_split()(model, x)
+            distributed.batch_split()(model, x.flip(0))  # a second update of the running statistics
+        loss, _ = BatchHardTripletLoss(margin=0.5)(emb, pos, neg)
+        loss.backward()
+        ctx.sum_gradients(list(model.parameters()))
+        got[rows] = {"emb": emb.detach(), "grads": [p.grad for p in model.parameters()],
+                     "buffers": [b.clone() for b in model[1].buffers()]}
+    torch.save(got, Path(out_dir) / f"normed{rank}.pt")
+    dist.barrier()
+    dist.destroy_process_group()
+
+
+def test_batchnorm_takes_the_whole_batch_statistics_over_ranks(tmp_path):
+    """Two ranks describing shares of a batch normalise with the whole batch's mean and variance:
+    descriptors, summed gradients and running statistics are those of one process."""
+    from lifelongpr.losses.triplet import BatchHardTripletLoss
+
+    torch.multiprocessing.spawn(_normed_batch_worker, args=(2, str(tmp_path / "init"), str(tmp_path)),
+                                nprocs=2, join=True)
+    for rows in (10, 7):
+        model, x, pos, neg = _normed_problem(rows)
+        emb = model(x)
+        model(x.flip(0))
+        loss, _ = BatchHardTripletLoss(margin=0.5)(emb, pos, neg)
+        loss.backward()
+        for rank in range(2):
+            got = torch.load(tmp_path / f"normed{rank}.pt")[rows]
+            torch.testing.assert_close(got["emb"], emb.detach(), atol=1e-4, rtol=1e-4)
+            for mine, theirs in zip(got["grads"], [p.grad for p in model.parameters()]):
+                torch.testing.assert_close(mine, theirs, atol=1e-4, rtol=1e-3)
+            for mine, theirs in zip(got["buffers"], list(model[1].buffers())):
+                torch.testing.assert_close(mine, theirs, atol=1e-4, rtol=1e-4)
+
+
 class _MeanLinear(torch.nn.Module):
     """A stand-in descriptor model: the mean point of each cloud through a linear map."""
 

@@ -19,8 +19,11 @@ How a step is shared (where the paper is silent these are this project's choices
   This is DistributedDataParallel's synchronisation done by hand: DDP averages (the loss would
   need scaling by N), fixes its parameter set at construction (phases here freeze and unfreeze
   the backbone and the prompt) and would wrap the model the strategies address by attribute.
-- BatchNorm normalises each rank's slice on its own (as DDP without SyncBatchNorm does), so an
-  N-process run differs from the single-process run of the same global batch by that alone.
+- BatchNorm takes its statistics over the whole batch (:func:`global_batch_norm`, the arithmetic
+  of ``torch.nn.SyncBatchNorm``, which has no CPU version): the strategies' batches are ordered
+  (new pairs first, replayed pairs last), so per-rank statistics would normalise the new and the
+  replayed clouds apart, a different training, and leave each rank its own running statistics.
+  An N-process run then differs from the one-process run of its global batch by float sums only.
 - The descriptors of evaluation and of the replay selection's features are shared out by batch:
   rank r describes the batches r, r + N, ... of the single-process order (each batch the same
   clouds as in one process, so the same numbers) and the shares are all-gathered. Recall is then
@@ -141,6 +144,8 @@ class SplitBatches:
 
     def __init__(self, ctx: DistributedContext) -> None:
         self.ctx = ctx
+        # True while a forward describes this rank's share: BatchNorm then spans every rank's rows
+        self.sharing = False
 
     def __call__(self, forward, clouds: torch.Tensor, *args, **kwargs) -> torch.Tensor:
         """``kwargs`` that are tensors with a row per cloud (a prompt pool's ``routes``) are
@@ -155,8 +160,64 @@ class SplitBatches:
         rows = self.ctx.slice_rows(n)
         kwargs = {key: value[rows] if isinstance(value, torch.Tensor) and value.dim() > 0
                   and value.shape[0] == n else value for key, value in kwargs.items()}
-        local = forward(clouds[rows], *args, **kwargs)
+        self.sharing = True
+        try:
+            local = forward(clouds[rows], *args, **kwargs)
+        finally:
+            self.sharing = False
         return gather_rows(local, self.ctx, n)
+
+
+class _SummedOverRanks(torch.autograd.Function):
+    """The sum of a tensor over the ranks; its gradient on each rank is the sum of the ranks'
+    gradients of the sum (every rank's loss reads it)."""
+
+    @staticmethod
+    def forward(ctx, tensor: torch.Tensor) -> torch.Tensor:
+        total = tensor.clone()
+        dist.all_reduce(total, op=dist.ReduceOp.SUM)
+        return total
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor) -> torch.Tensor:
+        total = grad.contiguous().clone()
+        dist.all_reduce(total, op=dist.ReduceOp.SUM)
+        return total
+
+
+def global_batch_norm(norm: torch.nn.modules.batchnorm._BatchNorm, x: torch.Tensor) -> torch.Tensor:
+    """``norm`` in training mode on this rank's rows ``x`` (rows, C, ...) with the mean and variance
+    of every rank's rows (the default process group's), its running statistics updated alike on
+    every rank.
+
+    Two passes (the global mean, then the sum of squared deviations from it) rather than the sum
+    of squares, which cancels in float32 when a channel's mean is large against its spread. The
+    all-reduces carry gradients (their backward sums each rank's share), so the summed gradients
+    are those of one process normalising the whole batch.
+    """
+    all_reduce = _SummedOverRanks.apply
+    channels = x.shape[1]
+    dims = [0] + list(range(2, x.dim()))
+    shape = [1, channels] + [1] * (x.dim() - 2)
+    xf = x.float()
+    rows = torch.tensor([x.numel() // channels], dtype=torch.float32, device=x.device)
+    totals = all_reduce(torch.cat([xf.sum(dims), rows]))
+    count = totals[channels].detach()
+    mean = totals[:channels] / count
+    centred = xf - mean.view(shape)
+    var = all_reduce(centred.square().sum(dims)) / count
+    if norm.track_running_stats and norm.running_mean is not None:
+        with torch.no_grad():
+            norm.num_batches_tracked.add_(1)
+            factor = (1.0 / float(norm.num_batches_tracked) if norm.momentum is None
+                      else norm.momentum)
+            unbiased = var * count / (count - 1).clamp_min(1)  # one row: its variance is 0
+            norm.running_mean.mul_(1 - factor).add_(mean.detach() * factor)
+            norm.running_var.mul_(1 - factor).add_(unbiased.detach() * factor)
+    y = centred * torch.rsqrt(var + norm.eps).view(shape)
+    if norm.affine:
+        y = y * norm.weight.view(shape) + norm.bias.view(shape)
+    return y.to(x.dtype)
 
 
 _ACTIVE_SPLIT: SplitBatches | None = None

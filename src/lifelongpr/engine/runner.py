@@ -403,6 +403,10 @@ class LifelongRun:
             eval_started = time.perf_counter()
             row, one_percent, details = {}, {}, {}
             model.eval()
+            # the ranks' weights and BatchNorm statistics are equal by construction (summed
+            # gradients, whole-batch statistics); rank 0's are made everyone's before the ranks
+            # share the evaluation out, so that no float difference can mix two models
+            self.dist.broadcast_parameters(model)
             for e in range(stage + 1):
                 result = evaluate_environment(describe, envs[e])
                 row[envs[e].name] = result["recall@1"]

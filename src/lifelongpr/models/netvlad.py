@@ -26,6 +26,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from .norm import GlobalBatchNorm1d
+
 
 class ContextGating(nn.Module):
     """``y = x * sigmoid(BN(x W))`` (the public ``GatingContext`` with ``add_batch_norm=True``)."""
@@ -34,7 +36,7 @@ class ContextGating(nn.Module):
         super().__init__()
         self.dim = dim
         self.gating_weights = nn.Parameter(torch.randn(dim, dim) / math.sqrt(dim))
-        self.bn1 = nn.BatchNorm1d(dim)
+        self.bn1 = GlobalBatchNorm1d(dim)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         gates = torch.sigmoid(self.bn1(x @ self.gating_weights))
@@ -51,7 +53,7 @@ class NetVLADCore(nn.Module):
         scale = 1.0 / math.sqrt(feature_size)
         self.cluster_weights = nn.Parameter(torch.randn(feature_size, cluster_size) * scale)
         self.cluster_weights2 = nn.Parameter(torch.randn(1, feature_size, cluster_size) * scale)
-        self.bn1 = nn.BatchNorm1d(cluster_size)
+        self.bn1 = GlobalBatchNorm1d(cluster_size)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         b, n, c = x.shape
@@ -72,7 +74,7 @@ class NetVLAD(NetVLADCore):
         super().__init__(feature_size, cluster_size)
         self.hidden1_weights = nn.Parameter(
             torch.randn(feature_size * cluster_size, output_dim) / math.sqrt(feature_size))
-        self.bn2 = nn.BatchNorm1d(output_dim)
+        self.bn2 = GlobalBatchNorm1d(output_dim)
         self.context_gating = ContextGating(output_dim) if gating else None
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:

@@ -57,6 +57,7 @@ from torch import nn
 from ..errors import LifelongPRError
 from .base import Backbone
 from .netvlad import NetVLADCore
+from .norm import GlobalBatchNorm1d
 from .pointops import farthest_point_sample, gather, interpolate, knn, three_nn_weights
 
 
@@ -71,7 +72,7 @@ class SharedMLP(nn.Module):
             lin = nn.Linear(cin, cout, bias=False)
             nn.init.kaiming_normal_(lin.weight)
             self.linears.append(lin)
-            self.norms.append(nn.BatchNorm1d(cout))
+            self.norms.append(GlobalBatchNorm1d(cout))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         shape = x.shape[:-1]
@@ -159,7 +160,7 @@ class PatchAugNet(Backbone):
         self.vlads = nn.ModuleList(NetVLADCore(c, k) for k in clusters)  # on 128 / 1024 / N points
         self.attention = MLPAttention(c)
         self.fc = nn.Linear(c * sum(clusters), output_dim)
-        self.bn = nn.BatchNorm1d(output_dim)
+        self.bn = GlobalBatchNorm1d(output_dim)
 
     def forward(self, clouds: torch.Tensor, prompt: torch.Tensor | None = None) -> torch.Tensor:
         self.check_input(clouds, prompt, self.prompt_dim)

@@ -43,6 +43,7 @@ from torch import nn
 from ..engine.devices import autocast_dtype, no_autocast
 from .base import Backbone
 from .netvlad import NetVLAD
+from .norm import GlobalBatchNorm1d
 
 # Rows of the (rows, 1024) block of the fused STN layer computed at once (32 MiB in float32).
 _BLOCK_ROWS = 8192
@@ -109,11 +110,11 @@ class STN(nn.Module):
         nn.init.zeros_(self.fc3.weight)
         nn.init.zeros_(self.fc3.bias)
         if batch_norm:
-            self.bn1 = nn.BatchNorm1d(64)
-            self.bn2 = nn.BatchNorm1d(128)
-            self.bn3 = nn.BatchNorm1d(1024)
-            self.bn4 = nn.BatchNorm1d(512)
-            self.bn5 = nn.BatchNorm1d(256)
+            self.bn1 = GlobalBatchNorm1d(64)
+            self.bn2 = GlobalBatchNorm1d(128)
+            self.bn3 = GlobalBatchNorm1d(1024)
+            self.bn4 = GlobalBatchNorm1d(512)
+            self.bn5 = GlobalBatchNorm1d(256)
         self.register_buffer("identity", torch.eye(k).reshape(1, k * k), persistent=False)
 
     def _norm(self, name: str, x: torch.Tensor) -> torch.Tensor:
@@ -148,11 +149,11 @@ class PointNetFeat(nn.Module):
         self.conv3 = nn.Linear(64, 64)
         self.conv4 = nn.Linear(64, 128)
         self.conv5 = nn.Linear(128, feature_size)
-        self.bn1 = nn.BatchNorm1d(64)
-        self.bn2 = nn.BatchNorm1d(64)
-        self.bn3 = nn.BatchNorm1d(64)
-        self.bn4 = nn.BatchNorm1d(128)
-        self.bn5 = nn.BatchNorm1d(feature_size)
+        self.bn1 = GlobalBatchNorm1d(64)
+        self.bn2 = GlobalBatchNorm1d(64)
+        self.bn3 = GlobalBatchNorm1d(64)
+        self.bn4 = GlobalBatchNorm1d(128)
+        self.bn5 = GlobalBatchNorm1d(feature_size)
 
     def forward(self, clouds: torch.Tensor, prompt: torch.Tensor | None = None) -> torch.Tensor:
         b, n, _ = clouds.shape

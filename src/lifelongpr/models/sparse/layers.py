@@ -8,6 +8,7 @@ import torch
 from torch import nn
 
 from ...errors import LifelongPRError
+from ..norm import GlobalBatchNorm1d
 from .backends import SparseBackend
 from .coordinates import CoordinateSet, SparseTensor
 from .kernel_map import kernel_offsets
@@ -51,8 +52,8 @@ class SparseConv3d(nn.Module):
                 f"stride={self.stride}, transposed={self.transposed}, backend={self.backend.name}")
 
 
-class SparseBatchNorm(nn.BatchNorm1d):
-    """BatchNorm1d over the feature rows."""
+class SparseBatchNorm(GlobalBatchNorm1d):
+    """BatchNorm1d over the feature rows (over every rank's rows in a multi-process step)."""
 
     def forward(self, x: SparseTensor) -> SparseTensor:  # type: ignore[override]
         return x.replace(super().forward(x.feats))
