@@ -190,22 +190,27 @@ def global_batch_norm(norm: torch.nn.modules.batchnorm._BatchNorm, x: torch.Tens
     of every rank's rows (the default process group's), its running statistics updated alike on
     every rank.
 
-    Two passes (the global mean, then the sum of squared deviations from it) rather than the sum
-    of squares, which cancels in float32 when a channel's mean is large against its spread. The
-    all-reduces carry gradients (their backward sums each rank's share), so the summed gradients
-    are those of one process normalising the whole batch.
+    One all-reduce (each is a wait for the slowest rank) of the row count and of the sums of
+    ``x - k`` and ``(x - k)^2``, with ``k`` the running mean, the same on every rank: shifted near
+    the batch's mean, the sum of squares does not cancel in float32 where a channel's mean is large
+    against its spread (a fresh layer's running mean is 0; features of mean 1,000 times their
+    spread would lose digits in its first steps). The all-reduce carries
+    gradients (its backward sums each rank's share), so the summed gradients are those of one
+    process normalising the whole batch.
     """
-    all_reduce = _SummedOverRanks.apply
     channels = x.shape[1]
     dims = [0] + list(range(2, x.dim()))
     shape = [1, channels] + [1] * (x.dim() - 2)
     xf = x.float()
-    rows = torch.tensor([x.numel() // channels], dtype=torch.float32, device=x.device)
-    totals = all_reduce(torch.cat([xf.sum(dims), rows]))
-    count = totals[channels].detach()
-    mean = totals[:channels] / count
-    centred = xf - mean.view(shape)
-    var = all_reduce(centred.square().sum(dims)) / count
+    shift = (norm.running_mean.detach().float().clone() if norm.running_mean is not None
+             else xf.new_zeros(channels))
+    shifted = xf - shift.view(shape)
+    rows = xf.new_full((1,), float(x.numel() // channels))
+    totals = _SummedOverRanks.apply(torch.cat([shifted.sum(dims), shifted.square().sum(dims), rows]))
+    count = totals[2 * channels].detach()
+    offset = totals[:channels] / count  # the batch mean less the shift
+    mean = shift + offset
+    var = (totals[channels:2 * channels] / count - offset.square()).clamp_min(0)
     if norm.track_running_stats and norm.running_mean is not None:
         with torch.no_grad():
             norm.num_batches_tracked.add_(1)
@@ -214,7 +219,7 @@ def global_batch_norm(norm: torch.nn.modules.batchnorm._BatchNorm, x: torch.Tens
             unbiased = var * count / (count - 1).clamp_min(1)  # one row: its variance is 0
             norm.running_mean.mul_(1 - factor).add_(mean.detach() * factor)
             norm.running_var.mul_(1 - factor).add_(unbiased.detach() * factor)
-    y = centred * torch.rsqrt(var + norm.eps).view(shape)
+    y = (shifted - offset.view(shape)) * torch.rsqrt(var + norm.eps).view(shape)
     if norm.affine:
         y = y * norm.weight.view(shape) + norm.bias.view(shape)
     return y.to(x.dtype)
