@@ -194,9 +194,9 @@ def global_batch_norm(norm: torch.nn.modules.batchnorm._BatchNorm, x: torch.Tens
     ``x - k`` and ``(x - k)^2``, with ``k`` the running mean, the same on every rank: shifted near
     the batch's mean, the sum of squares does not cancel in float32 where a channel's mean is large
     against its spread (a fresh layer's running mean is 0; features of mean 1,000 times their
-    spread would lose digits in its first steps). The all-reduce carries
-    gradients (its backward sums each rank's share), so the summed gradients are those of one
-    process normalising the whole batch.
+    spread would lose digits in its first steps). The all-reduce carries gradients (its backward
+    sums each rank's share), so the summed gradients are those of one process normalising the
+    whole batch.
     """
     channels = x.shape[1]
     dims = [0] + list(range(2, x.dim()))
