@@ -4,10 +4,12 @@
 # --method M --set train.epoch_scale=0.075 ...` shows the result):
 # - every phase's epochs x 0.075: the plain stages' 60 epochs become 4, LifelongPR's 40 + 40
 #   become 3 + 3 (x0.1 at 2 of 3, the recipe's fraction);
-# - the plain stages drop their rate late, at 3 of 4 epochs (train.milestones [50] of 60) rather
-#   than at the recipe's half: with 4-epoch stages the half leaves 2 epochs at the full rate, too
-#   few to move the model towards a new environment (FT F 2.6 on the former demo data, seed 0;
-#   10.7 with the late drop);
+# - the plain stages keep their rate through their 4 epochs (train.milestones []: no drop) rather
+#   than dropping it at the recipe's half: with 4-epoch stages the half leaves 2 epochs at the full
+#   rate, too few to move the model towards a new environment (FT F 2.6 on the former demo data,
+#   seed 0; 10.7 with a drop at 3 of 4). On an AMD EPYC (AVX-512, two threads) the drop at 3 of 4
+#   gave FT's F 9.24 / 19.50 / 9.68 at seeds 0 / 1 / 2 and no drop 12.33 / 17.56 / 25.60, so the
+#   drop went (chosen by FT alone; LifelongPR's phases keep their recipe's drop at 2 of 3);
 # - the first stage (the base model every method starts from) 36 epochs, x0.1 at 30, at 3e-3:
 #   the paper's method needs a backbone that starts strong, and FT can only forget what it learned.
 #   With 18 epochs the Oxford-like domain gained recall while FT learned the next domains (the base
@@ -29,7 +31,7 @@ overrides:
   - train.epoch_scale=0.075
   - train.first_stage_epochs=480
   - train.first_stage_milestones=[400]
-  - train.milestones=[50]
+  - train.milestones=[]
   - train.batch_size=8
   - train.batch_size_limit=8
   - train.first_stage_lr=3e-3
