@@ -55,3 +55,26 @@ def test_config_takes_a_shipped_experiment_name(tmp_path):
     args.config = "no-such-experiment"
     with pytest.raises(ConfigError, match="no-such-experiment.*shipped: .*small"):
         assemble_config(args, "ft")
+
+
+@pytest.mark.parametrize("argv, named", [
+    (["report", "runs", "--out", "r", "--forgetting", "bogus"], "lifelongpr report: error: argument --forgetting"),
+    (["run", "--protocol", "seq1"], "lifelongpr run: error: the following arguments are required: --out"),
+    (["index", "build", "--ckpt", "m.pt"], "lifelongpr index build: error:"),
+    (["nosuchcommand"], "lifelongpr: error: argument COMMAND: invalid choice"),
+])
+def test_argument_errors_are_one_line_with_exit_code_2(argv, named, capsys):
+    from lifelongpr.cli import main
+
+    with pytest.raises(SystemExit) as stop:
+        main(argv)
+    assert stop.value.code == 2
+    err = capsys.readouterr().err
+    assert err.startswith(named) and err.count("\n") == 1 and "--help" in err
+
+
+def test_errors_of_an_action_name_it(tmp_path, capsys):
+    from lifelongpr.cli import main
+
+    assert main(["index", "info", "--index", str(tmp_path / "none.npz")]) == 2
+    assert capsys.readouterr().err.startswith("lifelongpr index info: error: ")

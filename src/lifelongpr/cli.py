@@ -22,7 +22,7 @@ from .errors import LifelongPRError
 
 # name -> one-line help (kept here so --help does not import every command module)
 COMMANDS = {
-    "demo": "generate synth-seq1, run ft / incloud / lifelongpr on MinkLoc3D, print the table",
+    "demo": "generate synth-seq1, run ft and lifelongpr (--methods adds others) on MinkLoc3D, print the table",
     "generate": "generate the synthetic lifelong benchmark (a domain or a protocol preset)",
     "prepare": "build training tuples and evaluation sets from raw runs (submaps + CSV)",
     "train": "train a backbone on one environment of a protocol",
@@ -46,6 +46,14 @@ QUIET_HELP = ("no progress bars and no status lines: only the result (JSON line 
 
 
 _NEGATIVE_VALUE = re.compile(r"^-\d|^-\.\d")
+
+
+class OneLineErrorParser(argparse.ArgumentParser):
+    """An argument parser whose errors are one line on stderr with exit code 2, as every other
+    refusal of the package is (argparse's own prints the whole usage block first)."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {' '.join(message.split())} (see {self.prog} --help)\n")
 
 
 def join_negative_values(parser: argparse.ArgumentParser, argv: list[str]) -> list[str]:
@@ -77,7 +85,7 @@ def join_negative_values(parser: argparse.ArgumentParser, argv: list[str]) -> li
 def build_parser() -> argparse.ArgumentParser:
     from . import __version__
 
-    parser = argparse.ArgumentParser(prog="lifelongpr", description=__doc__.splitlines()[0])
+    parser = OneLineErrorParser(prog="lifelongpr", description=__doc__.splitlines()[0])
     parser.add_argument("--version", action="version", version=f"lifelongpr {__version__}")
     # parsed by main() before the command name (and accepted after it by every command)
     parser.add_argument("-v", "--verbose", action="count", default=0,
@@ -111,7 +119,7 @@ def _add_verbosity_arguments(sub: argparse.ArgumentParser) -> None:
 def command_parser(name: str):
     """(module, argument parser) of the subcommand ``name``, with the shared ``-v`` and ``--quiet``."""
     module = importlib.import_module(f"lifelongpr.commands.{name.replace('-', '_')}")
-    sub = argparse.ArgumentParser(prog=f"lifelongpr {name}", description=COMMANDS[name])
+    sub = OneLineErrorParser(prog=f"lifelongpr {name}", description=COMMANDS[name])
     module.add_arguments(sub)
     _add_verbosity_arguments(sub)
     return module, sub
@@ -131,6 +139,9 @@ def main(argv: list[str] | None = None) -> int:
     name = argv[0]
     module, sub = command_parser(name)
     args = sub.parse_args(join_negative_values(sub, argv[1:]))
+    # a command with actions of its own (``index build``) names the action in its messages
+    action = getattr(args, "action", None)
+    name = f"{name} {action}" if isinstance(action, str) else name
     quiet = verbosity < 0 or bool(getattr(args, "quiet", False))
     verbosity = -1 if quiet else verbosity + int(getattr(args, "verbose", 0) or 0)
     configure_logging(verbosity)
