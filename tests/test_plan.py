@@ -68,6 +68,8 @@ def test_plan_variants(capsys):
     (["--protocol", "seq1", "--backbone", "minkloc"], "minkloc3d"),
     (["--protocol", "seq1", "--set", "method.promt_lr=1"], "method.promt_lr"),
     (["--protocol", "seq1", "--set", "train.epochs=10"], "train.milestones"),  # drop at 30 after the end
+    (["--protocol", "seq1", "--set", "train.epochs=1"], "a phase of 1 epoch holds none"),
+    (["--protocol", "seq1", "--set", "model.params.backend=bogus"], "sparse backend"),  # as run refuses it
     (["--protocol", "seq1", "--method", "lifelongpr", "--set", "method.backbone_epochs=0"],
      "method.backbone_epochs"),
     (["--protocol", "seq1", "--method", "ccl", "--set", "method.first_milestones=[300]"],

@@ -29,7 +29,7 @@ PACKAGE_CONFIG_DIR = Path(__file__).resolve().parent / "configs"
 def parse_override(text: str) -> tuple[list[str], Any]:
     """``"train.epochs=5"`` -> (["train", "epochs"], 5). Values are YAML scalars or lists."""
     if "=" not in text:
-        raise ConfigError(f"--set {text!r}: expected KEY=VALUE, e.g. train.epochs=5")
+        raise ConfigError(f"--set {text!r}: expected KEY=VALUE, e.g. train.epoch_scale=0.1")
     key, raw = text.split("=", 1)
     key = key.strip()
     if not key or any(not part for part in key.split(".")):

@@ -21,7 +21,7 @@ def add_run_arguments(parser: argparse.ArgumentParser, method: bool = True) -> N
                         help="an experiment YAML merged over the method's defaults (a path, or a "
                              "shipped name such as small)")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                        help="override any setting, e.g. --set train.epochs=5 (repeatable)")
+                        help="override any setting, e.g. --set train.epoch_scale=0.1 or --set memory.tau=8 (repeatable)")
     parser.add_argument("--seed", type=int, default=None)
     add_device_argument(parser, default=None)
     parser.add_argument("--precision", default=None, choices=["fp32", "bf16", "auto"])

@@ -25,9 +25,13 @@ def run(args) -> int:
     from ..config import build_run_config
     from ..data.protocol import load_protocol
     from ..engine.plan import training_plan
+    from ..engine.run_checks import check_run_config
 
     cfg = build_run_config(args.protocol, args.method, args.backbone, overrides=args.overrides,
                            config=args.config)
     protocol = load_protocol(cfg.protocol, cfg.data_root or None)
+    # the checks `run` makes before it writes (schedules, loop settings, the model's parameters):
+    # a plan that run would refuse is refused here too
+    check_run_config(cfg, len(protocol.names), environment_names=list(protocol.names))
     print(json.dumps(training_plan(cfg, protocol.names, protocol.name), indent=2))
     return 0

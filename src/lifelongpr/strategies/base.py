@@ -83,9 +83,10 @@ def check_schedule(epochs: int, milestones: list[int], epochs_key: str, mileston
         raise ConfigError(f"{epochs_key}: a phase that trains needs at least 1 epoch, got {epochs!r}")
     for m in milestones:
         if not 1 <= m < epochs:
+            fits = ("a phase of 1 epoch holds none" if epochs == 1
+                    else f"expected 1 .. {epochs - 1}, as {epochs_key} = {epochs}")
             raise ConfigError(f"{milestones_key}: milestone {m} is outside the phase's epochs "
-                              f"(expected 1 .. {epochs - 1}, as {epochs_key} = {epochs}; set "
-                              f"{milestones_key} with it, [] for no drop)")
+                              f"({fits}; set {milestones_key} with it, [] for no drop)")
     if list(milestones) != sorted(set(milestones)):
         raise ConfigError(f"{milestones_key}: expected increasing milestones, got {list(milestones)}")
 
