@@ -604,6 +604,11 @@ def test_transfer_matrix_of_models_trained_on_one_environment_each(protocol, tra
     m = summary["matrix"]
     assert m[1][1] == pytest.approx(own, abs=0.01)
     assert summary["per_environment"]["dcc"]["advantage"] == pytest.approx(m[1][1] - m[0][1], abs=0.01)
+    # without --quiet the matrix is printed as a Markdown table (header, separator, a row a model)
+    assert main(["transfer", "--ckpt", str(trained / "model.pt"), "--ckpt", str(other / "model.pt"),
+                 "--protocol", str(protocol), "--env", "oxford", "--env", "dcc"]) == 0
+    table = [line for line in capsys.readouterr().out.splitlines() if line.startswith("|")]
+    assert table[:2] == ["| trained on | oxford | dcc |", "|---|---|---|"] and len(table) == 4
 
 
 def test_transfer_refuses_a_model_of_several_environments(protocol, tmp_path, capsys):

@@ -313,7 +313,10 @@ def test_cross_domain_command(tmp_path, capsys):
                  "--scale", "tiny", "--out", str(out)]) == 0
     rows = json.loads(out.read_text())["rows"]
     assert rows[0]["world"] == "dcc-like" and set(rows[0]["recall"]) == {"dcc-like", "hankou-like"}
-    assert "| dcc-like |" in capsys.readouterr().out
+    table = [line for line in capsys.readouterr().out.splitlines() if line.startswith("|")]
+    # a Markdown table: header, separator, one row per world
+    assert table[0] == "| world | dcc-like | hankou-like |" and table[1] == "|---|---|---|"
+    assert table[2].startswith("| dcc-like |")
     assert main(["cross-domain", "--world", "nowhere-like", "--scale", "tiny"]) != 0
     assert "valid domains" in capsys.readouterr().err
 

@@ -43,6 +43,7 @@ def run(args) -> int:
     print(f"Recall@1 (%), descriptor: {descriptor}; rows: world (database in its own recipe), "
           "columns: recipe of the queries")
     print("| world | " + " | ".join(recipes) + " |")
+    print("|---" * (len(recipes) + 1) + "|")
     for row in rows:
         print(f"| {row['world']} | " + " | ".join(f"{row['recall'][r]:.1f}" for r in recipes) + " |")
     result = {"descriptor": descriptor, "scale": args.scale, "seed": args.seed, "rows": rows}

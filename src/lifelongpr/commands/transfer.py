@@ -51,6 +51,7 @@ def _print_table(summary: dict) -> None:
     cols = summary["environments"]
     print("Recall@1 (%): trained on (rows), evaluated on (columns)")
     print("| trained on | " + " | ".join(cols) + " |")
+    print("|---" * (len(cols) + 1) + "|")
     for name, row in zip(summary["trained_on"], summary["matrix"]):
         print(f"| {name} | " + " | ".join(f"{v:.1f}" for v in row) + " |")
     for name, cell in summary["per_environment"].items():
