@@ -152,6 +152,12 @@ def test_index_build_and_query_cli(small_map, tmp_path, capsys):
     assert places[0]["path"].endswith("run1/4.bin") and places[0]["distance"] == pytest.approx(0, abs=1e-4)
     assert places[0]["northing"] == 40.0 and places[0]["easting"] == 1.0
     assert [p["distance"] for p in places] == sorted(p["distance"] for p in places)
+    # more places asked for than the map holds: all of them, and a warning that says so
+    assert main(["query", "--index", str(idx), "--cloud", str(query), "-k", "50", "--json",
+                 "--device", "cpu"]) == 0
+    captured = capsys.readouterr()
+    assert len(json.loads(captured.out.strip())["places"]) == 12
+    assert "-k 50 asks for more places than the map holds (12)" in captured.err
     # the same answers as a recogniser that describes the map itself
     rec = PlaceRecognizer(small_map / "model.pt", device="cpu")
     rec.build_map_from_pickle(small_map / "db.pickle", root=small_map, progress=None)

@@ -8,9 +8,12 @@ the spot (``--ckpt C --map DB.pickle``).
 from __future__ import annotations
 
 import json
+import logging
 from pathlib import Path
 
 from ._common import add_device_argument
+
+log = logging.getLogger(__name__)
 
 
 def add_arguments(parser) -> None:
@@ -64,6 +67,9 @@ def run(args) -> int:
         recognizer = PlaceRecognizer(args.ckpt, device=args.device)
         recognizer.build_map_from_pickle(args.map, root=args.root, run=args.run, progress=None)
     built = recognizer.index
+    if args.k > len(built):
+        log.warning("query: -k %d asks for more places than the map holds (%d): every place is "
+                    "returned, ranked", args.k, len(built))
     if args.exact:
         recognizer.index = _exact_view(recognizer.index)
     # every query cloud is read and checked (a raw or metric one refused) before anything is written
