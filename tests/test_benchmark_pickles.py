@@ -6,6 +6,7 @@ import os
 import pickle
 import sys
 import types
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -147,6 +148,28 @@ def test_training_round_trip_relative_to_root(tmp_path):
         np.testing.assert_allclose(a.position, b.position)
     with pytest.raises(DataError, match="not inside root"):
         write_training_tuples(tmp_path / "x.pickle", tuples, root=tmp_path / "elsewhere")
+
+
+def test_paths_relative_to_the_working_directory_are_stored_relative_to_root(tmp_path, monkeypatch):
+    # a data set written into `data/x` (the loaders give `root / stored`, relative to the working
+    # directory) stores `runA/...`, as the public pickles store paths under their dataset folder
+    monkeypatch.chdir(tmp_path)
+    _make_clouds(tmp_path / "data" / "x", "runA", [1, 2])
+    root = Path("data/x")
+    tuples = [TrainingTuple(id=i, timestamp=i + 1, path=str(root / "runA" / "pointcloud_20m" / f"{i + 1}.bin"),
+                            positives=np.array([1 - i], dtype=np.int64), non_negatives=np.arange(2),
+                            position=np.array([float(i), 0.0]))
+              for i in range(2)]
+    write_training_tuples(root / "training_queries.pickle", tuples, root=root)
+    raw = safe_load_pickle(root / "training_queries.pickle")
+    assert [raw[i]["query"] for i in range(2)] == ["runA/pointcloud_20m/1.bin", "runA/pointcloud_20m/2.bin"]
+    assert [t.path for t in load_training_tuples(root / "training_queries.pickle", root=root)] == \
+        [t.path for t in tuples]
+    # a path given relative to the root already is kept as it is
+    write_training_tuples(root / "again.pickle", [TrainingTuple(
+        id=i, timestamp=i + 1, path=f"runA/pointcloud_20m/{i + 1}.bin", positives=np.array([1 - i]),
+        non_negatives=np.arange(2), position=np.array([float(i), 0.0])) for i in range(2)], root=root)
+    assert safe_load_pickle(root / "again.pickle")[0]["query"] == "runA/pointcloud_20m/1.bin"
 
 
 def test_tuple_without_positives_loads_as_published(tmp_path, caplog):

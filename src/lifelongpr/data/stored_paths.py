@@ -73,11 +73,24 @@ class PathResolver:
 
 
 def relative_to_root(path: str, root: Optional[PathLike], where: str) -> str:
+    """``path`` as a pickle stores it: relative to ``root``, in POSIX form.
+
+    A relative ``path`` is a path on this machine (relative to the working directory, as the
+    loaders give them: ``root / stored``) when it lies under ``root`` so read; otherwise it is
+    taken as relative to ``root`` already and kept. An absolute one must lie under ``root``.
+    """
     if root is None:
         return str(path)
     root_p = Path(root).expanduser()
     p = Path(path)
     if not p.is_absolute():
+        # the same folder spelt relative to the working directory: a data set generated or
+        # prepared into `data/x` stores `runs/...`, not `data/x/runs/...`
+        for base, candidate in ((root_p, p), (root_p.resolve(), p.resolve())):
+            try:
+                return candidate.relative_to(base).as_posix()
+            except ValueError:
+                continue
         return PurePosixPath(*p.parts).as_posix() if p.parts else str(path)
     for base, candidate in ((root_p, p), (root_p.resolve(), p), (root_p.resolve(), p.resolve())):
         try:
