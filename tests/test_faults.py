@@ -261,6 +261,33 @@ def test_a_signal_during_a_checkpoint_write_waits_for_the_file(tmp_path, monkeyp
     assert _no_temporary_files(tmp_path)
 
 
+def test_a_kill_after_the_previous_generation_was_kept_leaves_no_stray_link(tmp_path, monkeypatch):
+    """Killed between keeping the previous generation (a hard link to the current file) and
+    renaming the new file in, ``checkpoint.prev.pt`` and ``checkpoint.pt`` are one file. The next
+    save's link to it then renames onto its own file, which POSIX makes a no-op that leaves the
+    link's name behind (a test kill at a random moment once found it)."""
+    from lifelongpr.engine.checkpoint import save_checkpoint
+
+    path = tmp_path / "checkpoint.pt"
+    save_checkpoint(path, {"epoch": 1}, keep_previous=True)
+    save_checkpoint(path, {"epoch": 2}, keep_previous=True)
+    real_replace = os.replace
+
+    def killed_before_the_new_file(src, dst):
+        if Path(dst) == path:
+            raise SystemExit(137)  # the process dies; its temporary file is the next start's to clear
+        return real_replace(src, dst)
+
+    monkeypatch.setattr(os, "replace", killed_before_the_new_file)
+    with pytest.raises(SystemExit):
+        save_checkpoint(path, {"epoch": 3}, keep_previous=True)
+    monkeypatch.undo()
+    assert os.path.samefile(path, previous_path(path))  # the state a kill there leaves
+    save_checkpoint(path, {"epoch": 4}, keep_previous=True)
+    assert load_checkpoint(path)["epoch"] == 4 and load_checkpoint(previous_path(path))["epoch"] == 2
+    assert _no_temporary_files(tmp_path), sorted(p.name for p in tmp_path.glob(".*.tmp"))
+
+
 @pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")  # that is the point
 def test_a_signal_whose_exception_a_finaliser_swallows_still_stops_the_run():
     """A signal handled while a ``__del__`` runs raises inside it, where Python drops the

@@ -12,6 +12,7 @@ terabyte is refused before anything is allocated.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import io
 import os
@@ -92,6 +93,12 @@ def _keep_as_previous(path: Path) -> None:
     import shutil
 
     previous = previous_path(path)
+    # a save killed after this step and before its rename leaves the two names on one file; a new
+    # link to it would then be renamed onto its own file, which POSIX makes a no-op that leaves
+    # the link's name behind. The previous generation is already this file: nothing to keep.
+    with contextlib.suppress(OSError):
+        if os.path.samefile(path, previous):
+            return
     fd, link = tempfile.mkstemp(prefix=f".{previous.name}.", suffix=".tmp", dir=path.parent)
     os.close(fd)
     os.unlink(link)
