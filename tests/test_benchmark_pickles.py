@@ -172,6 +172,26 @@ def test_paths_relative_to_the_working_directory_are_stored_relative_to_root(tmp
     assert safe_load_pickle(root / "again.pickle")[0]["query"] == "runA/pointcloud_20m/1.bin"
 
 
+def test_root_relative_paths_stay_as_they_are_wherever_the_command_runs(tmp_path, monkeypatch):
+    from lifelongpr.data.stored_paths import relative_to_root
+
+    root = tmp_path / "ds"
+    _make_clouds(root, "runA", [1])
+    # the working directory inside the root: "runA/..." names the root's file, not a cwd one
+    monkeypatch.chdir(root / "runA")
+    assert relative_to_root("runA/pointcloud_20m/1.bin", root, "w") == "runA/pointcloud_20m/1.bin"
+    # a folder named like the root: the file that exists decides (here the root's own ds/ds/...)
+    _make_clouds(root / "ds", "runB", [2])
+    monkeypatch.chdir(tmp_path)
+    assert relative_to_root("ds/runB/pointcloud_20m/2.bin", "ds", "w") == "ds/runB/pointcloud_20m/2.bin"
+    assert relative_to_root("ds/runA/pointcloud_20m/1.bin", "ds", "w") == "runA/pointcloud_20m/1.bin"
+    # a run folder that is a symbolic link out of the root is stored as spelt, not as resolved
+    _make_clouds(tmp_path / "store", "runC", [3])
+    os.symlink(tmp_path / "store" / "runC", root / "runC")
+    assert relative_to_root("ds/runC/pointcloud_20m/3.bin", root, "w") == "runC/pointcloud_20m/3.bin"
+    assert relative_to_root(str(root / "runC/pointcloud_20m/3.bin"), root, "w") == "runC/pointcloud_20m/3.bin"
+
+
 def test_tuple_without_positives_loads_as_published(tmp_path, caplog):
     # PointNetVLAD's construct_query_dict writes an isolated submap as an entry with no positives;
     # the public trainers skip it as an anchor and keep it as the others' negative.

@@ -8,6 +8,7 @@ store paths relative to ``root``, in POSIX form.
 
 from __future__ import annotations
 
+import os
 import re
 from pathlib import Path, PurePosixPath, PureWindowsPath
 from typing import Any, Optional
@@ -75,23 +76,28 @@ class PathResolver:
 def relative_to_root(path: str, root: Optional[PathLike], where: str) -> str:
     """``path`` as a pickle stores it: relative to ``root``, in POSIX form.
 
-    A relative ``path`` is a path on this machine (relative to the working directory, as the
-    loaders give them: ``root / stored``) when it lies under ``root`` so read; otherwise it is
-    taken as relative to ``root`` already and kept. An absolute one must lie under ``root``.
+    A relative ``path`` that names a file under ``root`` as it stands is relative to ``root``
+    already and kept. Otherwise it is read as a path on this machine, relative to the working
+    directory (as the loaders give them: ``root / stored``), and stored relative to ``root`` when
+    it lies under it (spelt as given: symbolic links are not followed); else kept. An absolute
+    one must lie under ``root``.
     """
     if root is None:
         return str(path)
     root_p = Path(root).expanduser()
     p = Path(path)
     if not p.is_absolute():
-        # the same folder spelt relative to the working directory: a data set generated or
-        # prepared into `data/x` stores `runs/...`, not `data/x/runs/...`
-        for base, candidate in ((root_p, p), (root_p.resolve(), p.resolve())):
+        kept = PurePosixPath(*p.parts).as_posix() if p.parts else str(path)
+        if safe_is_file(root_p / p):
+            return kept
+        # the same folder spelt from the working directory: a data set generated or prepared
+        # into `data/x` stores `runs/...`, not `data/x/runs/...`
+        for base, candidate in ((root_p, p), (Path(os.path.abspath(root_p)), Path(os.path.abspath(p)))):
             try:
                 return candidate.relative_to(base).as_posix()
             except ValueError:
                 continue
-        return PurePosixPath(*p.parts).as_posix() if p.parts else str(path)
+        return kept
     for base, candidate in ((root_p, p), (root_p.resolve(), p), (root_p.resolve(), p.resolve())):
         try:
             return candidate.relative_to(base).as_posix()
