@@ -81,6 +81,13 @@ def test_plan_bad_input_names_it(capsys, argv, named):
     assert named in err and err.count("\n") == 1
 
 
+def test_plan_of_an_optional_backend_needs_it_not_installed(capsys):
+    # a plan made on a laptop for a run on a machine with MinkowskiEngine: the backend does not
+    # change the plan, so it is not imported here (an unknown name is refused above)
+    assert main(["plan", "--protocol", "seq1", "--set", "model.params.backend=minkowski"]) == 0
+    assert json.loads(capsys.readouterr().out)["backbone"] == "minkloc3d"
+
+
 def test_build_run_config_layers_as_the_cli():
     cfg = build_run_config("seq1", "lifelongpr", "pointnetvlad", overrides=["memory.tau=8"], config="small")
     assert (cfg.memory.select, cfg.memory.infoq, cfg.memory.tau, cfg.memory.k_total) == ("greedy", True, 8.0, 32)

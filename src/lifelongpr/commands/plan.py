@@ -32,6 +32,24 @@ def run(args) -> int:
     protocol = load_protocol(cfg.protocol, cfg.data_root or None)
     # the checks `run` makes before it writes (schedules, loop settings, the model's parameters):
     # a plan that run would refuse is refused here too
-    check_run_config(cfg, len(protocol.names), environment_names=list(protocol.names))
+    check_run_config(_on_an_installed_backend(cfg), len(protocol.names),
+                     environment_names=list(protocol.names))
     print(json.dumps(training_plan(cfg, protocol.names, protocol.name), indent=2))
     return 0
+
+
+def _on_an_installed_backend(cfg):
+    """``cfg`` with a known but optional sparse backend (spconv, MinkowskiEngine) replaced by the
+    pure-torch one, which every machine has: a plan does not depend on the backend (the weights
+    are the same in each), and may be made on a machine without the one the run will use. An
+    unknown name is kept, so that it is refused as ``run`` refuses it."""
+    import copy
+
+    from ..models.sparse import known_backends
+
+    backend = cfg.model.params.get("backend")
+    if backend in (None, "torch", "auto") or backend not in known_backends():
+        return cfg
+    checked = copy.deepcopy(cfg)
+    checked.model.params["backend"] = "torch"
+    return checked

@@ -17,7 +17,8 @@ from .backends import SparseBackend, TorchBackend
 from .coordinates import CoordinateSet, SparseTensor, quantize
 from .kernel_map import KernelMap, build_kernel_map, kernel_offsets, output_set
 from .arithmetic import gather_matmul_scatter
-from .registry import AutoBackend, available_backends, backend_for_device, get_backend, register_backend
+from .registry import (AutoBackend, available_backends, backend_for_device, get_backend, known_backends,
+                       register_backend)
 from .layers import GeMPooling, SparseBatchNorm, SparseConv3d, SparseReLU, global_avg_pool
 
 __all__ = [
@@ -32,6 +33,7 @@ __all__ = [
     "get_backend",
     "backend_for_device",
     "available_backends",
+    "known_backends",
     "register_backend",
     "SparseBackend",
     "TorchBackend",

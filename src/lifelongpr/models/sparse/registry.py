@@ -68,9 +68,14 @@ def get_backend(name: str = "torch") -> SparseBackend:
         if name not in _BACKENDS:
             raise LifelongPRError(
                 f"sparse backend: unknown name {name!r}; expected one of "
-                f"{', '.join(repr(n) for n in sorted({*_BACKENDS, *_OPTIONAL}))}")
+                f"{', '.join(repr(n) for n in known_backends())}")
         _INSTANCES[name] = _BACKENDS[name]()
     return _INSTANCES[name]
+
+
+def known_backends() -> list[str]:
+    """Every name :func:`get_backend` accepts, installed here or not."""
+    return sorted({*_BACKENDS, *_OPTIONAL})
 
 
 def available_backends() -> list[str]:
