@@ -78,3 +78,15 @@ def test_errors_of_an_action_name_it(tmp_path, capsys):
 
     assert main(["index", "info", "--index", str(tmp_path / "none.npz")]) == 2
     assert capsys.readouterr().err.startswith("lifelongpr index info: error: ")
+
+
+def test_a_closed_stdout_ends_quietly():
+    """``lifelongpr plan ... | head -1``: the reader goes away; no traceback, the shell's 141."""
+    import subprocess
+    import sys
+
+    proc = subprocess.Popen([sys.executable, "-m", "lifelongpr.cli", "plan", "--protocol", "seq1"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    proc.stdout.close()  # before the command has written anything (it is still importing)
+    err = proc.stderr.read().decode()
+    assert proc.wait() == 141 and "Traceback" not in err, err

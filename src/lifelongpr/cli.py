@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import errno
 import importlib
+import os
 import re
 import shlex
 import sys
@@ -152,6 +153,14 @@ def main(argv: list[str] | None = None) -> int:
         # one line, whatever the message quotes (a YAML parser's excerpt, a path with a newline)
         print(f"lifelongpr {name}: error: {' '.join(str(exc).split())}", file=sys.stderr)
         return 2
+    except BrokenPipeError:
+        # the reader of stdout went away (`lifelongpr plan ... | head`): stop quietly, as a shell
+        # tool does, instead of a traceback (and a second one when Python flushes stdout at exit)
+        try:
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        except (OSError, ValueError, AttributeError):  # a stdout without a file descriptor
+            pass
+        return 141
     except OSError as exc:
         if exc.errno not in (errno.ENOSPC, errno.EDQUOT):
             raise
