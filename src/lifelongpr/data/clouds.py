@@ -241,10 +241,13 @@ def _read_ply(path: Path) -> np.ndarray:
     if missing:
         raise DataError(f"{path}: the 'vertex' element lacks properties {missing}; expected x, y, z")
     try:
-        columns = [np.asarray(vertex[axis], dtype=np.float64) for axis in "xyz"]
-        intensity = next((n for n in _PCD_INTENSITY if n in names), None)
-        if intensity is not None:
-            columns.append(np.asarray(vertex[intensity], dtype=np.float64))
+        # a damaged value casts to NaN with a numpy warning; the check of every reader's points
+        # refuses it by name, so the warning would only repeat it
+        with np.errstate(invalid="ignore", over="ignore"):
+            columns = [np.asarray(vertex[axis], dtype=np.float64) for axis in "xyz"]
+            intensity = next((n for n in _PCD_INTENSITY if n in names), None)
+            if intensity is not None:
+                columns.append(np.asarray(vertex[intensity], dtype=np.float64))
         return np.stack(columns, axis=1)
     except (TypeError, ValueError) as exc:  # x, y or z declared as a list property
         raise DataError(f"{path}: vertex x, y, z must be scalar numeric properties ({exc})") from None
@@ -477,7 +480,8 @@ def _read_any(p: Path, bin_format: Optional[str] = None) -> np.ndarray:
         points = _read_bin_scan(p, bin_format) if ext == ".bin" and bin_format is not None else reader(p)
     except OSError as exc:
         raise DataError(f"{p}: cannot read file ({exc})") from exc
-    points = np.asarray(points, dtype=np.float64)
+    with np.errstate(invalid="ignore", over="ignore"):  # NaN from a damaged value: refused later, by name
+        points = np.asarray(points, dtype=np.float64)
     if points.ndim != 2 or points.shape[1] < 3:
         raise DataError(f"{p}: expected points of shape (N, 3), got {points.shape}")
     return points
